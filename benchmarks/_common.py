@@ -67,14 +67,17 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def timed(function, repeats: int = 3):
-    """``(result, median wall s, median CPU s)`` of `repeats` calls."""
+def timed(function, repeats: int = 3, budget_s: float = 20.0):
+    """``(result, median wall s, median CPU s)`` of `repeats` calls (fewer once
+    `budget_s` seconds are spent: a 40 s SciPy fit is timed once)."""
     walls, cpus, result = [], [], None
     for _ in range(repeats):
         wall, cpu = time.perf_counter(), time.process_time()
         result = function()
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
+        if sum(walls) > budget_s:
+            break
     return result, statistics.median(walls), statistics.median(cpus)
 
 

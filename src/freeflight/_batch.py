@@ -29,10 +29,12 @@ flight never changes the results of the others beyond the integration tolerance
 (shared step sequences make results depend on the company a flight keeps at the
 level of the integrator's rtol/atol).
 
-Several devices (``jax.devices()``): each chunk is split along the flight axis over
-a ``Mesh(devices, ("flights",))`` with ``PartitionSpec("flights")``; every device
-solves its own block (``jax.shard_map``), no communication. Several processes
-(``jax.distributed.initialize()``): each process passes its own flights and gets
+Several devices (``jax.devices()``): each chunk is split along the flight axis into
+one equal block per device, and every device solves its block alone (no
+communication). In one process the blocks are dispatched asynchronously, one call
+per device; across processes (``jax.distributed.initialize()``) they form one
+``jax.shard_map`` program over the global ``Mesh(devices, ("flights",))`` with
+``PartitionSpec("flights")``, each process passing its own flights and getting
 their results; see docs/scaling.md.
 """
 
@@ -178,8 +180,10 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
-    integrated at least as accurately as alone. Returns ``(observed (n, S, C), ok)``
-    with one `ok` for the whole integration.
+    integrated at least as accurately as alone; a flight that blows up (non-finite
+    or beyond `BLOWN_UP`) is frozen and fails alone. Returns ``(observed (n, S, C),
+    ok)``: observed ``inf`` for a failed flight, `ok` False when the integration
+    as a whole failed (step budget).
     """
     names = model.states
 
@@ -196,9 +200,13 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
         return jnp.stack([jnp.asarray(derivatives[name], dtype=y.dtype) for name in names])
 
     def rhs(s, ys, args):
-        return jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
+        derivatives = jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
+        # A flight that blows up is frozen where it is (and fails below) instead of
+        # dragging every flight's steps to nothing.
+        return jnp.where(_alive(ys) & jnp.all(jnp.isfinite(derivatives), axis=1, keepdims=True), derivatives, 0.0)
 
     def worst_flight(error):  # error: (n, n_states), already scaled by atol + rtol |y|
+        error = jnp.where(jnp.isfinite(error), error, 0.0)
         return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=1)))
 
     solution = diffrax.diffeqsolve(
@@ -223,12 +231,25 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
 
     per_station = jax.vmap(observe, in_axes=(0, 0, None, None, None, None))
     observed = jax.vmap(per_station, in_axes=(None, 0, 0, 0, 0, 0))(x, ys, coefficients, constants, knots, splines)
-    ok = (solution.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(observed))
-    return jnp.where(ok, observed, jnp.inf), ok
+    ok = solution.result == diffrax.RESULTS.successful
+    flight_ok = ok & jnp.all(_alive(jnp.reshape(ys, (ys.shape[0], -1))), axis=1) \
+        & jnp.all(jnp.isfinite(observed), axis=(1, 2))
+    return jnp.where(flight_ok[:, None, None], observed, jnp.inf), ok
+
+
+#: A state beyond this magnitude marks a flight's integration as blown up.
+BLOWN_UP = 1e10
+
+
+def _alive(ys):
+    """Per row of `ys` (flights x values): finite and not blown up, keepdims."""
+    return jnp.all(jnp.isfinite(ys) & (jnp.abs(ys) < BLOWN_UP), axis=-1, keepdims=True)
 
 
 def _residuals(kernel: Kernel, theta, fixed, slots, data: FlightArrays):
-    """``(r (B, m), ok (B,))``: measured - observed of every member, 0 where not measured."""
+    """``(r (B, m), ok (B,), whole)``: measured - observed of every member (0 where
+    not measured); `ok` per member; `whole` False when a shared-step integration
+    failed as a whole (its step budget), so that it must be redone flight by flight."""
     model, integrator = kernel.model, kernel.integrator
     full = jnp.concatenate([theta, fixed], axis=1)
     coefficients, initial = full[:, slots[0]], full[:, slots[1]]  # (B, F, .)
@@ -240,38 +261,38 @@ def _residuals(kernel: Kernel, theta, fixed, slots, data: FlightArrays):
     args = (flat(coefficients), flat(initial))
     inputs = (flat(data.constants), flat(data.knots), flat(data.splines))
     if kernel.shared_steps:
-        observed, _ = _solve_shared(model, integrator, *args, data.x[0, 0], *inputs)
+        observed, whole = _solve_shared(model, integrator, *args, data.x[0, 0], *inputs)
     else:
         def solve(c, y0, x, k, kn, sp):
             return solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]
 
-        observed = jax.vmap(solve)(args[0], args[1], flat(data.x), *inputs)
+        observed, whole = jax.vmap(solve)(args[0], args[1], flat(data.x), *inputs), jnp.asarray(True)
     observed = observed.reshape(data.measured.shape)
     ok = jnp.all(jnp.isfinite(observed), axis=(1, 2, 3))
     r = jnp.where(data.mask > 0, data.measured - observed, 0.0).reshape(b, -1)
-    return r, ok
+    return r, ok, whole
 
 
 def _evaluate_with(kernel: Kernel, theta, fixed, slots, data):
-    """``(r, J = dr/dtheta (B, m, p), ok)`` of every member."""
+    """``(r, J = dr/dtheta (B, m, p), ok, whole)`` of every member (see `_residuals`)."""
     p = theta.shape[1]
     if kernel.jacobian == "forward":
         def shifted(d):  # d (p,) moves unknown j of every member: flights are independent
-            r, ok = _residuals(kernel, theta + d, fixed, slots, data)
-            return r, (r, ok)
+            r, ok, whole = _residuals(kernel, theta + d, fixed, slots, data)
+            return r, (r, ok, whole)
 
-        jacobian, (r, ok) = jax.jacfwd(shifted, has_aux=True)(jnp.zeros(p, dtype=theta.dtype))
-        return r, jacobian, ok
+        jacobian, (r, ok, whole) = jax.jacfwd(shifted, has_aux=True)(jnp.zeros(p, dtype=theta.dtype))
+        return r, jacobian, ok, whole
     step = float(kernel.jacobian) * jnp.where(theta != 0, jnp.abs(theta), 1.0)  # (B, p)
-    r, ok = _residuals(kernel, theta, fixed, slots, data)
+    r, ok, whole = _residuals(kernel, theta, fixed, slots, data)
 
     def column(j):
         moved = theta + jax.nn.one_hot(j, p, dtype=theta.dtype) * step
-        rj, okj = _residuals(kernel, moved, fixed, slots, data)
-        return (rj - r) / jnp.take(step, j, axis=1)[:, None], okj
+        rj, okj, wholej = _residuals(kernel, moved, fixed, slots, data)
+        return (rj - r) / jnp.take(step, j, axis=1)[:, None], okj, wholej
 
-    columns, oks = jax.lax.map(column, jnp.arange(p))
-    return r, jnp.moveaxis(columns, 0, -1), ok & jnp.all(oks, axis=0)
+    columns, oks, wholes = jax.lax.map(column, jnp.arange(p))
+    return r, jnp.moveaxis(columns, 0, -1), ok & jnp.all(oks, axis=0), whole & jnp.all(wholes)
 
 
 def _evaluate(kernel: Kernel, theta, fixed, slots, data, alone):
@@ -279,13 +300,13 @@ def _evaluate(kernel: Kernel, theta, fixed, slots, data, alone):
     by flight, and so is every evaluation when `alone` (a traced bool) is set: one
     program serves both, so the per-flight polish costs no compilation."""
     if not kernel.shared_steps:
-        return _evaluate_with(kernel, theta, fixed, slots, data)
+        return _evaluate_with(kernel, theta, fixed, slots, data)[:3]
     b, m, p = theta.shape[0], data.mask[0].size, theta.shape[1]
-    idle = lambda: (jnp.zeros((b, m)), jnp.zeros((b, m, p)), jnp.zeros(b, bool))  # noqa: E731
+    idle = lambda: (jnp.zeros((b, m)), jnp.zeros((b, m, p)), jnp.zeros(b, bool), jnp.asarray(False))  # noqa: E731
     shared = jax.lax.cond(alone, idle, lambda: _evaluate_with(kernel, theta, fixed, slots, data))
     per_flight = dataclasses.replace(kernel, shared_steps=False)
-    return jax.lax.cond(alone | ~jnp.all(shared[2]), lambda: _evaluate_with(per_flight, theta, fixed, slots, data),
-                        lambda: shared)
+    return jax.lax.cond(alone | ~shared[3], lambda: _evaluate_with(per_flight, theta, fixed, slots, data)[:3],
+                        lambda: shared[:3])
 
 
 def _column_scale(jacobian):
@@ -423,9 +444,11 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone
 
 @functools.lru_cache(maxsize=None)
 def _compiled(kernel: Kernel, devices: tuple):
-    """The jitted batch solve for `kernel`, sharded over `devices` when several."""
+    """The jitted batch solve for `kernel`, and for a multi-process run its version
+    sharded over the global `devices` (``jax.shard_map`` over a
+    ``Mesh(devices, ("flights",))``, ``PartitionSpec("flights")``)."""
     block = functools.partial(solve_members, kernel)
-    if len(devices) == 1:
+    if len(devices) == 1 or jax.process_count() == 1:
         return jax.jit(block), None
     mesh = Mesh(np.array(devices), ("flights",))
     spec, replicated = PartitionSpec("flights"), PartitionSpec()
@@ -458,9 +481,10 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     there, finishes every flight with its own steps so that results match single
     fits (`polish=False` skips it and keeps the shared pass strict).
 
-    The member count must be a multiple of the device count. In a multi-process run
-    (``jax.process_count() > 1``) `members` are this process's members and every
-    process must call with the same shapes; results are this process's.
+    The member count must be a multiple of the device count; each device fits an
+    equal block. In a multi-process run (``jax.process_count() > 1``) `members`
+    are this process's members, all processes run one program sharded over the
+    global devices and must call with the same shapes; results are this process's.
     """
     devices = tuple(devices or jax.devices())
     function, sharding = _compiled(kernel, devices)
@@ -468,12 +492,21 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
 
     def call(members, iterations, alone, enough, release=0.0):
         arguments = tuple(jnp.asarray(a) for a in (iterations, alone, enough, release))
-        if sharding is not None and jax.process_count() == 1:
-            members = jax.device_put(members, sharding)
-        elif sharding is not None:
+        if sharding is not None:  # several processes: one global program
             members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, np.asarray(a)), members)
-        out = function(arguments[0], members, slots, *arguments[1:])
-        return {k: _local(v) for k, v in out.items()}
+            out = function(arguments[0], members, slots, *arguments[1:])
+            return {k: _local(v) for k, v in out.items()}
+        # One process: every device gets its block of members as its own call; the
+        # calls are dispatched asynchronously and run side by side. (One shard_map
+        # program over several CPU host devices deadlocked here from ~64 flights per
+        # device: jax 0.10.2, XLA CPU.)
+        size = members.start.shape[0] // len(devices)
+        parts = []
+        for i, device in enumerate(devices):
+            part = jax.tree.map(lambda a: jax.device_put(a[i * size:(i + 1) * size], device), members)
+            placed = jax.device_put((arguments, slots), device)
+            parts.append(function(placed[0][0], part, placed[1], *placed[0][1:]))
+        return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
     polishing = kernel.shared_steps and polish and max_iterations > 0
     out = call(members, max_iterations, False, POLISH_FROM if polishing else 0.0, release)
