@@ -61,7 +61,30 @@ def test_non_convergence_returns_best_iterate_flagged():
 
 def test_starting_values_that_do_not_integrate_raise_fit_error():
     with pytest.raises(ff.FitError, match="do not integrate"):
-        ff.fit("pitch-cubic", gemini_flights(seed=0), guess={"C3": -50.0, "C4": 1.0})
+        ff.fit("pitch-cubic", gemini_flights(seed=0), guess={"C3": -50.0, "C4": 1.0}, restart=False)
+
+
+# Guesses from which the corrections fail: one that does not integrate (run585 passes
+# the separatrix of the softening moment), one 20% off that LM alone does not bring
+# home within 10 iterations.
+FAILING_GUESSES = [
+    pytest.param({"C3": -50.0, "C4": 1.0}, "does not integrate", {}, id="not-integrating"),
+    pytest.param({**GEMINI, "C3": GEMINI["C3"] * 0.8}, "did not converge", {"max_iterations": 10},
+                 id="not-converging"),
+]
+
+
+@pytest.mark.parametrize("guess, why, options", FAILING_GUESSES)
+def test_a_failing_guess_is_redone_from_the_data_based_start_and_says_so(guess, why, options):
+    flights = gemini_flights(seed=0)
+    own = ff.fit("pitch-cubic", flights, **options)
+    with pytest.warns(ff.StartWarning, match=why):
+        result = ff.fit("pitch-cubic", flights, guess=guess, **options)
+    assert own.converged and result.converged and result.ssr == pytest.approx(own.ssr, rel=1e-9)
+    assert why in result.message and why in result.warnings[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ff.StartWarning)  # a converging guess is left alone
+        ff.fit("pitch-cubic", flights, guess={n: p.value for n, p in own.parameters.items() if not p.fixed})
 
 
 def test_fewer_measured_values_than_unknowns_names_the_flight():

@@ -26,6 +26,7 @@ from ._errors import (  # noqa: E402
     ModelError as ModelError,
     ParameterError as ParameterError,
     SimulationError as SimulationError,
+    StartWarning as StartWarning,
     UnitsWarning as UnitsWarning,
 )
 from ._fit import fit as fit, solve as solve  # noqa: E402

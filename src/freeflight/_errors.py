@@ -54,5 +54,10 @@ class IdentifiabilityWarning(FreeflightWarning):
     """Some parameter combination is not (or barely) determined by the data."""
 
 
+class StartWarning(FreeflightWarning):
+    """The given starting values were set aside: the fit from them failed and was
+    redone from the data-based start."""
+
+
 class UnitsWarning(FreeflightWarning):
     """Values look like they are in other units than the model expects."""

@@ -23,6 +23,8 @@ right one, at one or two more iterations. ``"gauss-newton"`` (plain, undamped),
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 
 import equinox as eqx
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._errors import FitError
+from ._errors import FitError, StartWarning
 from ._problem import Problem, _jacobian_at, scaled_residuals
 from ._result import FitResult, IterationRecord, make_result
 from ._simulate import Integrator
@@ -149,6 +151,7 @@ def fit(
     integrator: Integrator | None = None,
     max_iterations: int = 100,
     on_iteration: Callable[[IterationRecord], None] | None = None,
+    restart: bool = True,
 ) -> FitResult:
     """Fit `model` to `flights` by differential corrections.
 
@@ -161,27 +164,66 @@ def fit(
     - `per_flight`: coefficients each flight has its own value of (``"C3"``), or
       that one flight has its own of (``"C3[run582]"``); others are shared.
     - `free`: coefficients the model holds (``Model.held``) to fit instead.
-    - `guess`: starting values by name; a user guess always overrides the model's
-      data-based starting values.
+    - `guess`: starting values by name; a user guess overrides the model's
+      data-based starting values (but see `restart`).
     - `solver`: ``"auto"``, ``"levenberg-marquardt"``, ``"damped-gauss-newton"``,
       ``"gauss-newton"`` or an optimistix least-squares solver instance.
     - `integrator`: solver and tolerances of the integration (`Integrator`).
     - `max_iterations`: budget of solver steps.
     - `on_iteration`: called on the host with an `IterationRecord` after each
       accepted correction (the CLI prints the paper-style log with it).
+    - `restart`: when a `guess` was given and the fit from it fails (the guess does
+      not integrate, or the corrections do not converge), fit again from the
+      data-based start, keep that fit if it is better, and say so (a `StartWarning`,
+      and in ``message`` and ``warnings``). False: the guess is the only start.
 
     **Returns:** a `FitResult`. A fit that does not converge returns its best iterate
     with ``converged=False`` and the reason in ``status``/``message``.
 
     Raises `DataError`/`ParameterError` for unusable input and `FitError` when the
-    starting values themselves cannot be integrated.
+    starting values cannot be integrated (with `restart`: neither the guess nor the
+    data-based start).
     """
     from . import models
 
     problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
                             integrator=integrator)
-    return solve(problem, problem.starting_values(guess), solver=solver, max_iterations=max_iterations,
-                 on_iteration=on_iteration)
+    options = dict(solver=solver, max_iterations=max_iterations, on_iteration=on_iteration)
+    start = problem.starting_values(guess)
+    if not guess or not restart:
+        return solve(problem, start, **options)
+    return _with_restart(problem, start, options)
+
+
+def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResult:
+    """The fit from the guess `start`; if it fails, the better of it and the fit
+    from the data-based start (the paper's Appendix: starting values from the data
+    are what make the corrections converge from a poor guess)."""
+    try:
+        first, why = solve(problem, start, **options), None
+    except FitError:
+        first, why = None, f"it does not integrate for {', '.join(problem.failed_flights(start)) or '?'}"
+    if first is not None:
+        if first.converged:
+            return first
+        why = f"it did not converge: {first.status}"
+    data_start = problem.starting_values(None)
+    if np.allclose(data_start, start, rtol=1e-12, atol=0):
+        if first is None:
+            raise FitError(f"the starting values do not integrate ({why}); give better guesses (guess={{...}})")
+        return first
+    try:
+        again = solve(problem, data_start, **options)
+    except FitError:
+        if first is None:
+            raise FitError(f"neither the guess nor the data-based start integrates ({why}); "
+                           "give better guesses (guess={...})") from None
+        return first
+    if first is not None and not again.converged and again.ssr >= first.ssr:
+        return first
+    note = f"the fit from the given guess failed ({why}); fitted again from the data-based start"
+    warnings.warn(note, StartWarning, stacklevel=3)
+    return dataclasses.replace(again, message=f"{note}; {again.message}", warnings=(note, *again.warnings))
 
 
 def solve(
