@@ -84,6 +84,14 @@ class DampedGaussNewton(optx.AbstractGaussNewton):
     verbose: Callable = _silent
 
 
+#: Levenberg-Marquardt's trust region: widened tenfold after a step whose actual
+#: reduction is at least 3/4 of the predicted one (optimistix's default: 3.5x above
+#: 0.99), shrunk fourfold below 1/100. Measured on the Gemini problem: from the
+#: data-based start 10 iterations instead of 21; from 40 random starts 20% off, the
+#: same 36 reach the minimum, in a median 11 iterations instead of 15.
+TRUST_REGION = optx.ClassicalTrustRegion(high_cutoff=0.75, high_constant=10.0)
+
+
 def make_solver(name: str, rtol: float = RTOL, atol: float = ATOL, record: bool = False):
     """The optimistix solver called `name` (see `fit`'s ``solver`` argument)."""
     verbose = _verbose if record else _silent
@@ -92,7 +100,8 @@ def make_solver(name: str, rtol: float = RTOL, atol: float = ATOL, record: bool 
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, verbose=verbose)
     if name == "levenberg-marquardt":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+        return eqx.tree_at(lambda s: s.search, solver, TRUST_REGION)
     raise ValueError(
         f"unknown solver {name!r}; use 'auto', 'damped-gauss-newton', 'gauss-newton' or 'levenberg-marquardt'"
     )
