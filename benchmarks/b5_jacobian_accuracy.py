@@ -25,7 +25,7 @@ import freeflight as ff
 from freeflight._sensitivity import finite_difference
 
 UNKNOWNS = ("C1", "C2", "C3", "C4", "alpha0", "dalpha0")
-UNITS = {"C1": "deg ft", "C2": "deg^3 ft", "C3": "deg ft^2", "C4": "deg^3 ft^2", "alpha0": "deg/deg", "dalpha0": "ft"}
+UNITS = {"C1": "deg ft", "C2": "deg^3 ft", "C3": "deg ft^2", "C4": "deg^3 ft^2", "alpha0": "(deg per deg)", "dalpha0": "ft"}
 
 
 def one_sided(model, values, x, step, integrator):
@@ -80,7 +80,7 @@ def plot(x, errors, reference):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7), sharex=True, layout="constrained")
     styles = {"forward mode (rtol 1e-8)": ("C0", "-", 2.0), "forward mode (rtol 1e-12)": ("C0", ":", 2.0),
               "one-sided FD h=0.001": ("C1", "-", 1.0), "one-sided FD h=1e-06": ("C2", "-", 1.0),
               "one-sided FD h=1e-08": ("C3", "-", 1.0), "central FD h=0.001": ("C4", "--", 1.0),
@@ -97,7 +97,8 @@ def plot(x, errors, reference):
         ax.set_xlabel("x, distance along the path (ft)")
     for ax in axes[:, 0]:
         ax.set_ylabel("|J - J_hand| / max |J_hand|")
-    axes[0, 0].legend(fontsize=7, loc="lower right")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
     fig.suptitle("Eq. 2 sensitivities: forward mode and finite differences against the hand-derived Eq. 5/6")
     C.RESULTS.mkdir(exist_ok=True)
     path = C.RESULTS / "b5_jacobian_accuracy.png"
