@@ -12,7 +12,9 @@ The floor: the floating-point work of the forward-mode integrations of one fit,
     evaluations x steps x stages x (RHS + p tangent JVPs + RK update) flops,
 
 with the steps of one flight's Tsit5 integration (rtol = atol = 1e-8) measured and
-the evaluations per fit taken from the run (iterations + start + polish).
+the evaluations per fit taken from the run (iterations + start + polish). In time,
+the floor is those flops at the machine's float64 matrix-product rate (measured in
+the same run); `times_floor` says how far the batch is from it.
 
 Usage: ``python benchmarks/b3_throughput.py [--sizes 1 10 100 1000 10000] [--devices 1]
 [--chunk N] [--quick]``
@@ -60,6 +62,21 @@ def one_flight_steps() -> int:
                                    saveat=diffrax.SaveAt(ts=jnp.linspace(5.0, 200.0, 24)),
                                    stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8))
     return int(solution.stats["num_steps"])
+
+
+def matmul_gflops(size: int = 1500, repeats: int = 5) -> float:
+    """The machine's float64 rate on a dense matrix product (NumPy's BLAS, every
+    core): the yardstick that turns the floor's flops into seconds."""
+    a = np.random.default_rng(0).normal(size=(size, size))
+    a @ a
+    best = min(_seconds(lambda: a @ a) for _ in range(repeats))
+    return 2 * size**3 / best / 1e9
+
+
+def _seconds(function) -> float:
+    began = time.perf_counter()
+    function()
+    return time.perf_counter() - began
 
 
 def worker(n: int, chunk: int | None, seed: int) -> dict:
@@ -125,16 +142,23 @@ def main(argv=None):
                   f"peak RSS {row['peak_rss_mb']:.0f} MB, {row['converged']} converged", flush=True)
     steps = one_flight_steps()
     per_evaluation = flops_per_evaluation(steps)
+    gflops = matmul_gflops()
     for row in rows:
         evaluations = row["mean_iterations"] + 1 + 1  # + the start, + the polish's start
         row["floor_mflop_per_fit"] = evaluations * per_evaluation / 1e6
         row["achieved_mflops"] = row["floor_mflop_per_fit"] * row["fits_per_second"]
+        # The floor in time: the integrations' flops at the machine's matmul rate.
+        row["floor_fits_per_second"] = gflops * 1e3 / row["floor_mflop_per_fit"]
+        row["times_floor"] = row["floor_fits_per_second"] / row["fits_per_second"]
     columns = ["n", "devices", "chunk_size", "seconds", "fits_per_second", "peak_rss_mb", "converged",
-               "median_iterations", "max_iterations", "floor_mflop_per_fit", "achieved_mflops"]
+               "median_iterations", "max_iterations", "floor_mflop_per_fit", "achieved_mflops",
+               "floor_fits_per_second", "times_floor"]
     print(C.table(rows, columns, "B3: batch throughput (goal: >= 1,000 fits/s at N = 10,000, < 2 GB)"))
     print(f"\nfloor: {steps} Tsit5 steps x {STAGES} stages x ({RHS_FLOPS} + 6 x {JVP_FLOPS}) flops + update "
           f"= {per_evaluation / 1e3:.0f} kflop per forward-mode evaluation")
-    path = C.write(args.name, {"rows": rows, "one_flight_steps": steps, "flops_per_evaluation": per_evaluation})
+    print(f"machine: {gflops:.1f} GFLOP/s float64 on a {1500}x{1500} NumPy matrix product")
+    path = C.write(args.name, {"rows": rows, "one_flight_steps": steps, "flops_per_evaluation": per_evaluation,
+                               "matmul_gflops": gflops})
     print(f"wrote {path}")
 
 
