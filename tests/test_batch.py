@@ -100,8 +100,18 @@ def test_absurd_guess_fails_alone_and_chunking_changes_nothing(batch):
     assert chunked["shot2"].status == "start-failed" and not chunked["shot2"].converged
     assert np.all(np.isnan(chunked.values[2])) and np.all(np.isnan(chunked.stderr[2]))
     others = [i for i in range(len(GOOD)) if i != 2]
-    np.testing.assert_allclose(chunked.values[others], batch.values[others], rtol=2e-6)
+    # Chunks change a flight's company, so its shared steps: equal to well within
+    # the batch's reproducibility (1e-3 standard errors).
+    assert np.all(np.abs(chunked.values[others] - batch.values[others]) <= 1e-3 * batch.stderr[others])
     assert chunked.converged[others].all()
+
+
+def test_a_failing_guess_is_rescued_from_the_data_based_start(batch, singles):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rescued = ff.fit_batch("pitch-cubic", GOOD, guess={"C3[shot2]": -5.0})
+    assert rescued.info["rescued"] >= 1 and rescued.converged.all()
+    close(rescued["shot2"].values, singles["shot2"], "shot2", rtol=2e-5)
 
 
 def test_progress_is_reported_per_chunk():

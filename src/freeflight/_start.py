@@ -9,7 +9,9 @@
   with I, II the single and double integrals from x1. The data are faired with a
   cubic spline (the paper's "hand fairing") to form the integrals; the equations of
   all flights are solved together (shared C1..C4, per-flight alpha(x1), K), and the
-  state at x1 is carried back to x = 0 with the fitted coefficients.
+  state at x1 is carried back to x = 0 with the fitted coefficients. The integral
+  columns (`a2_columns`), the carry-back (`carry_back`) and `extrapolate_to_origin`
+  take rows of flights, so `fit_batch`'s vectorised start uses them too.
 - `oscillation_estimate`: a frequency/damping estimate (a damped sinusoid common to
   all flights, by search), the second candidate for `pitch-cubic`; the fitter keeps
   whichever candidate simulates closer to the data.
@@ -34,28 +36,70 @@ def _measured(flight, channel):
     return flight.x[given], values[given]
 
 
-def _fair(x, y, fine=16):
-    """A fine grid over [x0, x_end] and the spline fairing of the data on it."""
-    coefficients = spline_coefficients(x, y)
+def _fair(x, rows, fine=16):
+    """A fine grid over [x0, x_end] and the spline fairing of every row of data on it.
+
+    `rows` ``(B, S)`` are values at the common stations `x` ``(S,)``; returns the
+    grid ``(G,)`` and the faired rows ``(B, G)``. One row (a single fit's flight)
+    gets its own spline. Several rows are faired by one matrix ``(G, S)``, built
+    from the splines of the S unit vectors (the spline is linear in the data), so
+    the cost does not grow with B; the same numbers to rounding.
+    """
     grid = np.concatenate([np.linspace(x[i], x[i + 1], fine, endpoint=False) for i in range(len(x) - 1)] + [x[-1:]])
     index = np.clip(np.searchsorted(x, grid, side="right") - 1, 0, len(x) - 2)
     dx = grid - x[index]
-    a, b, c, d = coefficients[index].T
-    return grid, a + dx * (b + dx * (c + dx * d))
+
+    def faired(y):
+        a, b, c, d = spline_coefficients(x, y)[index].T
+        return a + dx * (b + dx * (c + dx * d))
+
+    if len(rows) > 1:
+        fairing = np.stack([faired(unit) for unit in np.eye(len(x))], axis=1)  # (G, S)
+        return grid, rows @ fairing.T
+    return grid, faired(rows[0])[None]
 
 
 def _cumulative(grid, values):
-    steps = 0.5 * (values[1:] + values[:-1]) * np.diff(grid)
-    return np.concatenate([[0.0], np.cumsum(steps)])
+    """Running trapezoidal integral from grid[0], along the last axis of `values`."""
+    steps = 0.5 * (values[..., 1:] + values[..., :-1]) * np.diff(grid)
+    return np.concatenate([np.zeros(values.shape[:-1] + (1,)), np.cumsum(steps, axis=-1)], axis=-1)
+
+
+def a2_columns(x, alpha) -> dict:
+    """The integral columns of Eq. A2 at the stations, for flights at common stations.
+
+    **Arguments:**
+
+    - `x`: ``(S,)`` increasing stations (ft), S >= 3.
+    - `alpha`: ``(B, S)`` angles (deg) of B flights at `x`, every value measured.
+
+    **Returns:** ``{"C1": -I[alpha], "C2": -I[alpha^3] / 3, "C3": -II[alpha],
+    "C4": -II[alpha^3]}``, each ``(B, S)``: the multipliers of C1..C4 in Eq. A2,
+    with I, II the single and double integrals from x[0] of the spline-faired data
+    (trapezoids on a grid 16 times finer than the stations).
+    """
+    x = np.asarray(x, dtype=float)
+    grid, faired = _fair(x, np.asarray(alpha, dtype=float))
+    at_stations = np.searchsorted(grid, x)
+    i1, i3 = _cumulative(grid, faired), _cumulative(grid, faired**3)
+    integrals = {"C1": -i1, "C2": -i3 / 3, "C3": -_cumulative(grid, i1), "C4": -_cumulative(grid, i3)}
+    return {c: v[:, at_stations] for c, v in integrals.items()}
 
 
 def extrapolate_to_origin(x, values, points=3):
-    """The value at x = 0 of the line through the first few measured points."""
-    x, values = x[: min(points, len(x))], values[: min(points, len(x))]
-    if len(x) == 1 or x[0] == 0:
-        return float(values[0])
-    slope, intercept = np.polyfit(x, values, 1)
-    return float(intercept)
+    """The value at x = 0 of the line through the first few measured points.
+
+    `values` ``(S,)`` at stations `x` gives a float; ``(B, S)``, rows at common
+    stations, gives ``(B,)`` (one line per row).
+    """
+    values = np.asarray(values, dtype=float)
+    n = min(points, len(x))
+    x, first = np.asarray(x, dtype=float)[:n], values[..., :n]
+    if n == 1 or x[0] == 0:
+        intercept = first[..., 0]
+    else:
+        intercept = np.polyfit(x, first.T, 1)[1]
+    return float(intercept) if intercept.ndim == 0 else np.array(intercept)
 
 
 def default_start(model, flights, fixed):
@@ -70,23 +114,42 @@ def default_start(model, flights, fixed):
     return start
 
 
-def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int = 64) -> dict:
+#: Fixed RK4 steps carrying a state from the first station back to x = 0.
+CARRY_BACK_STEPS = 64
+
+
+def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int = CARRY_BACK_STEPS) -> dict:
     """Integrate `state` of a model without known inputs from `x_from` back to x = 0.
 
-    Classical RK4 with eager (uncompiled) JAX calls of the vector field: a few
-    milliseconds, and nothing to compile for a starting value.
+    **Arguments:**
+
+    - `coefficients`: ``{name: value}``; `state`: ``{state name: value}`` at
+      `x_from` (ft). A value is a number, or a ``(B,)`` array to carry B flights
+      back together (the vector field must then work elementwise on arrays, as
+      NumPy and `jax.numpy` expressions do).
+
+    **Returns:** the state at x = 0 by name: floats, or ``(B,)`` arrays; a flight
+    whose integration overflows keeps its state at `x_from`.
+
+    Classical RK4 with eager (uncompiled) calls of the vector field: the first
+    station is close to x = 0 (a fraction of a period), where 64 steps are
+    accurate to ~1e-10. About 1 ms for one flight and 2 ms for 128 (`pitch-cubic`),
+    with nothing to compile for a starting value.
     """
     if x_from == 0:
         return state
-    coef = {c: float(v) for c, v in coefficients.items()}
-    y = np.array([state[s] for s in model.states], dtype=float)
+    coef = {c: float(v) if np.ndim(v) == 0 else np.asarray(v, dtype=float) for c, v in coefficients.items()}
+    initial = np.stack(np.broadcast_arrays(*(np.asarray(state[s], dtype=float) for s in model.states)))
     h = -float(x_from) / steps
 
     def rhs(x, y):
         d = model.vector_field(x, dict(zip(model.states, y)), coef, {})
-        return np.array([float(d[s]) for s in model.states])
+        derivatives = np.empty_like(y)
+        for i, s in enumerate(model.states):
+            derivatives[i] = d[s]  # broadcasts a derivative that is the same for every flight
+        return derivatives
 
-    x = float(x_from)
+    x, y = float(x_from), initial
     with np.errstate(over="ignore", invalid="ignore"):  # a poor candidate may overflow: checked below
         for _ in range(steps):
             k1 = rhs(x, y)
@@ -94,7 +157,8 @@ def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int
             k3 = rhs(x + h / 2, y + h / 2 * k2)
             k4 = rhs(x + h, y + h * k3)
             y, x = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), x + h
-    return dict(zip(model.states, y)) if np.all(np.isfinite(y)) else state
+    y = np.where(np.all(np.isfinite(y), axis=0), y, initial)
+    return {s: float(v) if v.ndim == 0 else v for s, v in zip(model.states, y)}
 
 
 def pitch_cubic_start(model, flights, fixed):
@@ -180,11 +244,7 @@ def _eq_a2(model, flights, fixed):
         x, alpha = _measured(flight, "alpha")
         if len(x) < 3:
             continue
-        grid, faired = _fair(x, alpha)
-        at_stations = np.searchsorted(grid, x)
-        i1, i3 = _cumulative(grid, faired), _cumulative(grid, faired**3)
-        integrals = {"C1": -i1, "C2": -i3 / 3, "C3": -_cumulative(grid, i1), "C4": -_cumulative(grid, i3)}
-        columns = {c: v[at_stations] for c, v in integrals.items()}
+        columns = {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}
         known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
         for i in range(len(x)):
             local = np.zeros(2 * len(flights))

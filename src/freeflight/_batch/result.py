@@ -1,0 +1,217 @@
+"""`BatchResult`: the outcome of `fit_batch`, one independent fit per flight, as arrays.
+
+Conventions for flights that fail: ``converged`` is False, ``status`` says why
+(``"max-iterations"``, ``"diverged"``, ``"start-failed"``), and their `values` and
+`stderr` are NaN; the best iterate reached stays available in `best`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import types
+from collections.abc import Mapping
+
+import numpy as np
+
+from .._errors import ParameterError
+from .._model import Model
+from .._result import RANK_TOLERANCE
+
+#: What each status (`solver.STATUS`) means for the user.
+_MESSAGES = {
+    "converged": "converged: Gauss-Newton correction below tolerance",
+    "max-iterations": "stopped at the iteration budget; values are NaN, best iterate in `best`",
+    "diverged": "no step reduced the sum of squares (or Gauss-Newton diverged); values are NaN",
+    "start-failed": "the starting values do not integrate; give a better guess for this flight",
+}
+
+
+def _readonly(array, dtype=float) -> np.ndarray:
+    array = np.array(array, dtype=dtype)
+    array.flags.writeable = False
+    return array
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchFlight:
+    """One flight of a `BatchResult`: ``values``/``stderr`` by base name (NaN when
+    the fit did not converge; the best iterate is in ``best``)."""
+
+    name: str
+    converged: bool
+    status: str
+    message: str
+    iterations: int
+    sd: float
+    n_observations: int
+    values: Mapping[str, float]
+    stderr: Mapping[str, float]
+    best: Mapping[str, float]
+    fixed: Mapping[str, float]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BatchResult:
+    """The outcome of `fit_batch`: one independent fit per flight, as arrays.
+
+    Row i of every array is flight ``flights[i]``; columns follow `free` (base
+    names: ``C1``, ``alpha0``, ...).
+
+    - `values`, `stderr` ``(N, p)``: estimates and standard errors
+      (sqrt of the diagonal of ``sd^2 (J^T J)^-1``); NaN for a flight that did not
+      converge, and stderr NaN for a combination its data cannot determine.
+    - `best` ``(N, p)``: the best iterate of every flight (the start for
+      ``"start-failed"``), for diagnosis and restarts.
+    - `start` ``(N, p)``: the starting values used.
+    - `covariance` ``(N, p, p)``: NaN where not converged.
+    - `converged` ``(N,)`` bool, `status` (``"converged"``, ``"max-iterations"``,
+      ``"diverged"``, ``"start-failed"``), `iterations` ``(N,)`` (solver steps),
+      `sd` ``(N,)`` (sqrt(SSR / (n - p)) at the best iterate, deg), `n_observations`.
+    - `fixed`: ``{base: (N,) values}`` of the fixed parameters.
+    - `info`: how the batch ran (seconds, chunks, devices, step sharing, rescues).
+    """
+
+    model: Model
+    flights: tuple[str, ...]
+    free: tuple[str, ...]
+    values: np.ndarray
+    stderr: np.ndarray
+    best: np.ndarray
+    start: np.ndarray
+    covariance: np.ndarray
+    converged: np.ndarray
+    status: tuple[str, ...]
+    iterations: np.ndarray
+    sd: np.ndarray
+    n_observations: np.ndarray
+    fixed: Mapping[str, np.ndarray]
+    info: Mapping[str, object]
+
+    def __len__(self) -> int:
+        return len(self.flights)
+
+    def __getitem__(self, name: str) -> BatchFlight:
+        """The record of flight `name` (or of row `name` when an int)."""
+        if isinstance(name, (int, np.integer)):
+            i = int(name)
+        else:
+            try:
+                i = self._index[name]
+            except KeyError:
+                raise ParameterError(f"no flight {name!r} in this batch") from None
+        row = lambda a: types.MappingProxyType({b: float(v) for b, v in zip(self.free, a[i])})  # noqa: E731
+        return BatchFlight(
+            name=self.flights[i], converged=bool(self.converged[i]), status=self.status[i],
+            message=_MESSAGES[self.status[i]], iterations=int(self.iterations[i]), sd=float(self.sd[i]),
+            n_observations=int(self.n_observations[i]), values=row(self.values), stderr=row(self.stderr),
+            best=row(self.best), fixed=types.MappingProxyType({b: float(v[i]) for b, v in self.fixed.items()}),
+        )
+
+    @functools.cached_property
+    def _index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.flights)}
+
+    def value(self, base: str) -> np.ndarray:
+        """``(N,)`` estimates of `base` (NaN where not converged)."""
+        if base not in self.free:
+            raise ParameterError(f"{base!r} is not a free unknown of this batch (free: {', '.join(self.free)})")
+        return self.values[:, self.free.index(base)]
+
+    @property
+    def n_converged(self) -> int:
+        return int(np.count_nonzero(self.converged))
+
+    def summary(self) -> str:
+        """A Markdown summary: counts by status, and the spread of every estimate
+        over the converged flights."""
+        n, seconds = len(self), float(self.info.get("seconds", float("nan")))
+        lines = [f"# Batch fit: {self.model.name}, {n} flights", ""]
+        lines.append(f"- converged: {self.n_converged} of {n}"
+                     + "".join(f"; {s}: {c}" for s, c in self._counts().items() if s != "converged"))
+        if math.isfinite(seconds) and seconds > 0:
+            lines.append(f"- time: {seconds:.2f} s ({n / seconds:.0f} fits/s)")
+        ok = self.converged
+        if ok.any():
+            lines.append(f"- iterations: median {np.median(self.iterations[ok]):.0f}, max {self.iterations[ok].max()}")
+            lines.append(f"- sd (deg): median {np.median(self.sd[ok]):.4g}, max {np.max(self.sd[ok]):.4g}")
+            lines += ["", "| parameter | mean | std over flights | median | median stderr |", "|---|---|---|---|---|"]
+            for j, base in enumerate(self.free):
+                v, e = self.values[ok, j], self.stderr[ok, j]
+                lines.append(f"| {base} | {np.mean(v):.6g} | {np.std(v):.3g} | {np.median(v):.6g} | "
+                             f"{np.nanmedian(e) if np.isfinite(e).any() else float('nan'):.3g} |")
+        failed = [name for name, c in zip(self.flights, ok) if not c]
+        if failed:
+            shown = ", ".join(failed[:10]) + (f", ... ({len(failed)} in all)" if len(failed) > 10 else "")
+            lines += ["", f"Not converged: {shown}"]
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
+
+    def _counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for s in self.status:
+            counts[s] = counts.get(s, 0) + 1
+        return counts
+
+    def to_dataframe(self):
+        """One row per flight: status, iterations, sd, every value and its stderr."""
+        import pandas as pd
+
+        frame = pd.DataFrame({"flight": list(self.flights), "converged": self.converged, "status": list(self.status),
+                              "iterations": self.iterations, "sd": self.sd, "n_observations": self.n_observations})
+        for j, base in enumerate(self.free):
+            frame[base] = self.values[:, j]
+            frame[f"{base}_stderr"] = self.stderr[:, j]
+        for base, values in self.fixed.items():
+            frame[base] = values
+        return frame.set_index("flight")
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the model, the free names, and one entry per flight (NaN as None)."""
+        clean = lambda v: None if not math.isfinite(v) else v  # noqa: E731
+        flights = []
+        for i, name in enumerate(self.flights):
+            flights.append({
+                "flight": name, "converged": bool(self.converged[i]), "status": self.status[i],
+                "iterations": int(self.iterations[i]), "sd": clean(float(self.sd[i])),
+                "n_observations": int(self.n_observations[i]),
+                "values": {b: clean(float(v)) for b, v in zip(self.free, self.values[i])},
+                "stderr": {b: clean(float(v)) for b, v in zip(self.free, self.stderr[i])},
+                "best": {b: clean(float(v)) for b, v in zip(self.free, self.best[i])},
+                "fixed": {b: float(v[i]) for b, v in self.fixed.items()},
+            })
+        info = {k: v for k, v in self.info.items() if isinstance(v, (int, float, str, bool, list, tuple))}
+        return {"model": self.model.name, "free": list(self.free), "n_flights": len(self),
+                "n_converged": self.n_converged, "info": info, "flights": flights}
+
+    def to_json(self, path=None, *, indent: int = 2) -> str:
+        """`to_dict` as JSON text, also written to `path` when given."""
+        text = json.dumps(self.to_dict(), indent=indent)
+        if path is not None:
+            from .._io import write_text_atomic
+
+            write_text_atomic(path, text + "\n")
+        return text
+
+
+def _statistics(outputs: dict, mask: np.ndarray, n_free: int):
+    """sd, covariance and standard errors of every member (NumPy, batched)."""
+    residuals, jacobian = outputs["residuals"], outputs["jacobian"]
+    n_obs = mask.reshape(len(mask), -1).sum(axis=1).astype(int)
+    ssr = np.sum(residuals**2, axis=1)
+    sd = np.sqrt(ssr / np.maximum(n_obs - n_free, 1))
+    sd = np.where(outputs["start_ok"], sd, np.nan)
+    with np.errstate(all="ignore"):
+        norms = np.linalg.norm(jacobian, axis=1, keepdims=True)
+        norms = np.where(np.isfinite(norms) & (norms > 0), norms, 1.0)
+        _, s, vt = np.linalg.svd(np.nan_to_num(jacobian / norms), full_matrices=False)
+        keep = s > RANK_TOLERANCE * s[:, :1]
+        inverse = np.einsum("bkp,bk,bkq->bpq", vt, np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0), vt)
+        covariance = sd[:, None, None] ** 2 * inverse / (norms[:, 0, :, None] * norms[:, 0, None, :])
+        undetermined = np.einsum("bk,bkp->bp", ~keep, np.abs(vt) > 0.1) > 0
+        stderr = np.where(undetermined, np.nan, np.sqrt(np.clip(np.diagonal(covariance, axis1=1, axis2=2), 0, None)))
+    return sd, covariance, stderr, n_obs

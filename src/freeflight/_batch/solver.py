@@ -1,0 +1,268 @@
+"""The batched Levenberg-Marquardt loop of `fit_batch`, and its dispatch over devices.
+
+The linearised problems are solved in batch through the SVD of each flight's
+scaled Jacobian; damping, acceptance and termination are decided per flight.
+Termination: the Gauss-Newton correction of a flight is below
+``atol + rtol * |u|`` in scaled unknowns (a unit change of a scaled unknown moves
+that flight's residuals by about one degree), which is at least as strict as the
+single fit's criterion.
+
+Several devices (``jax.devices()``): each chunk is split along the flight axis into
+one equal block per device, and every device solves its block alone (no
+communication). In one process the blocks are dispatched asynchronously, one call
+per device; across processes (``jax.distributed.initialize()``) they form one
+``jax.shard_map`` program over the global ``Mesh(devices, ("flights",))`` with
+``PartitionSpec("flights")``, each process passing its own flights and getting
+their results; see docs/scaling.md.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .._fit import TRUST_REGION
+from .._result import RANK_TOLERANCE
+from .kernel import Kernel, Members, _evaluate
+
+#: Below the termination tolerances (`kernel.RTOL`, `kernel.ATOL`) the integration's
+#: own noise (1e-8 relative) can hide the minimum: a flight whose Gauss-Newton
+#: correction would gain less than `FLOOR` of its sum of squares (under ~1e-4
+#: standard errors) and whose step no longer lowers the sum of squares by more than
+#: rounding has converged.
+FLOOR = 1e-8
+#: Status names, indexed by the kernel's status codes.
+STATUS = ("converged", "max-iterations", "diverged", "start-failed")
+_CONVERGED, _MAX_ITERATIONS, _DIVERGED, _START_FAILED = range(4)
+
+
+def _column_scale(jacobian):
+    norms = jnp.linalg.norm(jacobian, axis=1)  # (B, p)
+    usable = jnp.isfinite(norms) & (norms > 0)
+    return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)
+
+
+def _steps(jacobian, r, lam):
+    """Damped (``lam``) and Gauss-Newton corrections from the SVD of ``J`` (B, m, p)."""
+    u, s, vt = jnp.linalg.svd(jacobian, full_matrices=False)
+    projected = jnp.einsum("bmk,bm->bk", u, r)
+    usable = s > RANK_TOLERANCE * s[:, :1]
+    inverse = jnp.where(usable, 1.0 / jnp.where(usable, s, 1.0), 0.0)
+    gauss_newton = -jnp.einsum("bkp,bk->bp", vt, inverse * projected)
+    damped = -jnp.einsum("bkp,bk->bp", vt, s / (s**2 + lam[:, None]) * projected)
+    return damped, gauss_newton, s[:, 0]
+
+
+def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone=False, enough=0.0, release=0.0):
+    """Batched differential corrections of every member from ``members.start``.
+
+    Pure JAX (jit/shard_map it). The loop's first pass evaluates the start (one
+    evaluation site in the program keeps compilation short); every later pass is
+    one Levenberg-Marquardt (or Gauss-Newton) step for each active member.
+    With ``max_iterations=0`` only the start is evaluated.
+
+    `alone` (traced bool): integrate every flight with its own steps even where
+    the kernel shares them. `enough` (traced): also stop a flight once its
+    Gauss-Newton correction would gain less than this fraction of its sum of
+    squares (0: never), for a first pass that a polish will finish. `release`
+    (traced): end the loop once no more than this fraction of the members is still
+    active (their status stays max-iterations), so that a few slow flights do not
+    hold a whole block; the caller resumes them together.
+
+    Returns a dict of arrays with leading axis B: ``theta`` (final or best
+    iterate), ``residuals``, ``jacobian`` (with respect to theta), ``status``
+    (index into `STATUS`), ``iterations`` and ``start_ok``.
+    """
+    start, fixed, data = members.start, members.fixed, members.data
+    b, p = start.shape
+    m = data.mask[0].size
+    ones = jnp.ones(b, bool)
+    state = dict(
+        k=jnp.asarray(0), u=jnp.zeros_like(start), r=jnp.zeros((b, m)), jac=jnp.zeros((b, m, p)),
+        loss=jnp.full(b, jnp.inf), lam=jnp.ones(b), ceiling=jnp.ones(b), active=ones,
+        good=ones, status=jnp.full(b, _MAX_ITERATIONS), iterations=jnp.zeros(b, int), scale=jnp.ones_like(start),
+        start=start, fixed=fixed, data=data,
+    )
+
+    def cond(s):
+        still = jnp.sum(s["active"])
+        return (s["k"] <= max_iterations) & (still > 0) & ((s["k"] == 0) | (still > release * b))
+
+    def small(correction, s):  # in scaled unknowns: theta = start + scale * u
+        theta = jnp.abs(s["start"] + s["scale"] * s["u"])
+        return jnp.all(jnp.abs(correction) <= kernel.atol + kernel.rtol * theta / s["scale"], axis=1)
+
+    def first(s, r, jac, ok):
+        """The start evaluated: scales, and members that cannot start set aside."""
+        good = ok & jnp.all(jnp.isfinite(jac), axis=(1, 2))
+        scale = _column_scale(jac)
+        jac = jnp.where(good[:, None, None], jac * scale[:, None, :], 0.0)
+        r = jnp.where(good[:, None], r, 0.0)
+        _, _, largest = _steps(jac, r, jnp.zeros(b))
+        # From now on a member whose start fails is evaluated at a good member's
+        # point (results ignored), so that its failure cannot spoil every evaluation.
+        index = jnp.where(good, jnp.arange(b), jnp.argmax(good))
+        d = s["data"]
+        data_e = eqx.tree_at(lambda d: (d.x, d.constants, d.knots, d.splines), d,
+                             (d.x[index], d.constants[index], d.knots[index], d.splines[index]))
+        return dict(
+            s, k=s["k"] + 1, r=r, jac=jac, loss=jnp.where(good, 0.5 * jnp.sum(r**2, axis=1), jnp.inf),
+            # Damping 1 in scaled unknowns (unit columns), as the single fit's trust
+            # region starts; a polish starts at a solution: nearly undamped, or weak
+            # directions crawl.
+            lam=jnp.where(alone, 1e-9 * jnp.maximum(largest, 1e-12) ** 2, 1.0),
+            ceiling=1e16 * jnp.maximum(largest, 1e-12) ** 2,
+            active=good, good=good, status=jnp.where(good, _MAX_ITERATIONS, _START_FAILED), scale=scale,
+            start=s["start"][index], fixed=s["fixed"][index], data=data_e,
+        )
+
+    def step(s, delta, done, floor, r_t, j_t, ok_t):
+        """One correction per active member: accept or reject, adapt the damping."""
+        u, r, jac, loss, lam = s["u"], s["r"], s["jac"], s["loss"], s["lam"]
+        active = s["active"] & ~done
+        j_t = j_t * s["scale"][:, None, :]
+        loss_t = jnp.where(ok_t & jnp.all(jnp.isfinite(j_t), axis=(1, 2)), 0.5 * jnp.sum(r_t**2, axis=1), jnp.inf)
+        if kernel.damped:
+            # The single fit's trust-region rule (`_fit.TRUST_REGION`), with the
+            # damping as the inverse radius: a step achieving `low` of its predicted
+            # reduction is taken, the damping /`widen` above `high`, x`shrink` when
+            # rejected. (Nielsen's update, tried first, left 8 in 40 random Gemini
+            # starts crawling at the iteration budget where this leaves 3.)
+            predicted = loss - 0.5 * jnp.sum((r + jnp.einsum("bmp,bp->bm", jac, delta)) ** 2, axis=1)
+            rho = (loss - loss_t) / jnp.where(predicted > 0, predicted, 1.0)
+            accept = active & (loss_t < loss) & (rho > TRUST_REGION.low_cutoff)
+            factor = jnp.where(accept, jnp.where(rho > TRUST_REGION.high_cutoff, 1 / TRUST_REGION.high_constant, 1.0),
+                               1 / TRUST_REGION.low_constant)
+            lam = jnp.where(active, lam * factor, lam)
+            # At the noise floor, a step that no longer lowers the sum of squares
+            # beyond rounding ends the fit; rejections without end (damping past
+            # every useful step) elsewhere mean divergence.
+            done = done | (active & floor & (loss - loss_t <= 1e-14 * loss))
+            diverged = active & ~accept & ~floor & (lam > s["ceiling"])
+        else:
+            accept = active & jnp.isfinite(loss_t)
+            diverged = active & ~accept
+
+        def pick(new, old):
+            return jnp.where(accept.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+        return dict(
+            s, k=s["k"] + 1, u=pick(u + delta, u), r=pick(r_t, r), jac=pick(j_t, jac), loss=pick(loss_t, loss),
+            lam=lam, active=active & ~diverged & ~done, iterations=s["iterations"] + active,
+            status=jnp.where(done, _CONVERGED, jnp.where(diverged, _DIVERGED, s["status"])),
+        )
+
+    def body(s):
+        starting = s["k"] == 0
+        damped, gauss_newton, _ = _steps(s["jac"], s["r"], s["lam"] if kernel.damped else jnp.zeros(b))
+        # What the Gauss-Newton correction would gain: k standard errors away from
+        # the minimum, gain / loss ~ k^2 / (n - p).
+        gain = s["loss"] - 0.5 * jnp.sum((s["r"] + jnp.einsum("bmp,bp->bm", s["jac"], gauss_newton)) ** 2, axis=1)
+        done = ~starting & s["active"] & (small(gauss_newton, s) | (gain < enough * s["loss"]))
+        floor = gain <= FLOOR * s["loss"] + kernel.atol**2
+        delta = jnp.where((s["active"] & ~done)[:, None], damped if kernel.damped else gauss_newton, 0.0)
+        point = jnp.where(starting, s["start"], s["start"] + s["scale"] * (s["u"] + delta))
+        r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"], alone)
+        return jax.lax.cond(starting, lambda: first(s, r_t, j_t, ok_t), lambda: step(s, delta, done, floor, r_t, j_t, ok_t))
+
+    final = jax.lax.while_loop(cond, body, state)
+    good, scale = final["good"], final["scale"]
+    return dict(
+        theta=jnp.where(good[:, None], final["start"] + scale * final["u"], start),
+        residuals=final["r"],
+        jacobian=final["jac"] / scale[:, None, :],
+        status=final["status"],
+        iterations=final["iterations"],
+        start_ok=good,
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(kernel: Kernel, devices: tuple):
+    """The jitted batch solve for `kernel`, and for a multi-process run its version
+    sharded over the global `devices` (``jax.shard_map`` over a
+    ``Mesh(devices, ("flights",))``, ``PartitionSpec("flights")``)."""
+    block = functools.partial(solve_members, kernel)
+    if len(devices) == 1 or jax.process_count() == 1:
+        return jax.jit(block), None
+    mesh = Mesh(np.array(devices), ("flights",))
+    spec, replicated = PartitionSpec("flights"), PartitionSpec()
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=(replicated, spec, replicated, replicated, replicated, replicated),
+                           out_specs=spec, check_vma=False)
+    return jax.jit(mapped), NamedSharding(mesh, spec)
+
+
+#: The shared-step pass stops a flight once its remaining Gauss-Newton gain is
+#: below this fraction of its sum of squares (~4e-3 standard errors from the
+#: minimum); the per-flight polish then needs one or two Gauss-Newton steps.
+POLISH_FROM = 1e-6
+#: The polish stops a flight once its Gauss-Newton gain is below this fraction of
+#: its sum of squares (~1e-6 standard errors), within `POLISH_ITERATIONS`.
+POLISH_TO = 1e-13
+POLISH_ITERATIONS = 6
+#: A chunk ends once no more than this fraction of its flights is still iterating;
+#: those are resumed together afterwards (a few slow flights would otherwise keep
+#: every flight of their chunk iterating: a vmapped loop runs to its slowest member).
+RELEASE = 1 / 32
+
+
+def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int = 100, devices=None,
+                polish: bool = True, release: float = 0.0) -> dict:
+    """`solve_members` compiled (and sharded over `devices`), results as NumPy.
+
+    With shared steps the integrations of a block interact at the level of the
+    integrator's tolerance, which blurs the last digits of the minimum: the shared
+    pass then stops near the minimum (`POLISH_FROM`) and a per-flight polish, from
+    there, finishes every flight with its own steps so that results match single
+    fits (`polish=False` skips it and keeps the shared pass strict).
+
+    The member count must be a multiple of the device count; each device fits an
+    equal block. In a multi-process run (``jax.process_count() > 1``) `members`
+    are this process's members, all processes run one program sharded over the
+    global devices and must call with the same shapes; results are this process's.
+    """
+    devices = tuple(devices or jax.devices())
+    function, sharding = _compiled(kernel, devices)
+    slots = tuple(jnp.asarray(s) for s in slots)
+
+    def call(members, iterations, alone, enough, release=0.0):
+        arguments = tuple(jnp.asarray(a) for a in (iterations, alone, enough, release))
+        if sharding is not None:  # several processes: one global program
+            members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, np.asarray(a)), members)
+            out = function(arguments[0], members, slots, *arguments[1:])
+            return {k: _local(v) for k, v in out.items()}
+        # One process: every device gets its block of members as its own call; the
+        # calls are dispatched asynchronously and run side by side. (One shard_map
+        # program over several CPU host devices deadlocked here from ~64 flights per
+        # device: jax 0.10.2, XLA CPU.)
+        size = members.start.shape[0] // len(devices)
+        parts = []
+        for i, device in enumerate(devices):
+            part = jax.tree.map(lambda a: jax.device_put(a[i * size:(i + 1) * size], device), members)
+            placed = jax.device_put((arguments, slots), device)
+            parts.append(function(placed[0][0], part, placed[1], *placed[0][1:]))
+        return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+
+    polishing = kernel.shared_steps and polish and max_iterations > 0
+    out = call(members, max_iterations, False, POLISH_FROM if polishing else 0.0, release)
+    if not polishing:
+        return out
+    restart = np.where(out["start_ok"][:, None], out["theta"], np.asarray(members.start))
+    polished = call(eqx.tree_at(lambda m: m.start, members, jnp.asarray(restart)), POLISH_ITERATIONS, True, POLISH_TO)
+    better = out["start_ok"] & (out["status"] == _CONVERGED) & (polished["status"] == _CONVERGED)
+    merged = {k: np.where(better.reshape((-1,) + (1,) * (v.ndim - 1)), polished[k], v) for k, v in out.items()}
+    merged["iterations"] = out["iterations"] + np.where(better, polished["iterations"], 0)
+    return merged
+
+
+def _local(array) -> np.ndarray:
+    """This process's rows of a global array sharded along axis 0, in order."""
+    if jax.process_count() == 1:
+        return np.asarray(array)
+    shards = sorted(array.addressable_shards, key=lambda s: s.index[0].start or 0)
+    return np.concatenate([np.asarray(s.data) for s in shards])
