@@ -10,10 +10,21 @@ on the paper's case 1 (one tricyclic flight, exact data, 9 unknowns) and case 2
   paper's plain Gauss-Newton (full corrections).
 
 A start succeeds when the solver reports convergence and every unknown ends within
-1% of its standard error (or 1e-6 relative) of the minimum found from the truth.
-All starts of a variant run as one batch (`freeflight._batch.solve_members`, each
-start its own member, flights integrated each with its own steps). Integration
-tolerance 1e-6 by default, as in the measurements quoted in the issue.
+1% of its standard error (or 1e-4 relative) of the minimum found from the truth, at
+a sum of squares no larger. All starts of a variant run as one batch
+(`freeflight._batch.solve_members`, each start its own member, flights integrated
+each with its own steps). Integration tolerance 1e-6 by default, as in the
+measurements quoted in the issue.
+
+Two rates per variant:
+
+- "as given": the corrections from the random start alone (the paper's claim);
+- "with restart": what `freeflight.fit(guess=start)` does (``restart=True``): a
+  start that does not integrate or does not converge is redone from the data-based
+  start (Eq. A2 and the frequency estimates), with the same Jacobian and solver.
+  Every such restart starts from the same point, so it is run once per variant.
+  A start that converges elsewhere (a local minimum, or a biased finite-difference
+  stationary point) is not restarted: it counts as a failure in both columns.
 
 Usage: ``python benchmarks/b4_robustness.py [--starts 200] [--rtol 1e-6] [--quick]``
 """
@@ -96,45 +107,64 @@ def main(argv=None):
         own_ok = own_ok and own.ssr <= best_ssr * (1 + 1e-6) + 1e-12
         print(f"{label}: {len(names)} unknowns; freeflight's own start reaches the minimum: {own_ok}", flush=True)
         slots = (np.asarray(problem.layout.coefficient_slots), np.asarray(problem.layout.initial_slots))
+        count = len(jax.devices())
+        data_start = np.repeat(problem.starting_values(None)[None], count, axis=0)
+
+        def run(kernel, starts):
+            return run_members(kernel, members(problem, starts), slots, max_iterations=args.max_iterations,
+                               polish=False)
+
+        def success(out):
+            ssr = np.sum(out["residuals"] ** 2, axis=1)
+            converged = out["status"] == 0
+            reached = (converged & np.all(np.abs(out["theta"] - minimum) <= tolerance, axis=1)
+                       & (ssr <= best_ssr * (1 + 1e-6) + 1e-12))
+            return converged, reached
+
         for spread in (0.2, 0.5):
             rng = np.random.default_rng(int(spread * 100))
             starts = truth_vector * (1 + rng.uniform(-spread, spread, (n_starts, len(names))))
-            count = len(jax.devices())
             if n_starts % count:  # pad to a multiple of the devices (extra rows ignored)
                 starts = np.concatenate([starts, np.repeat(starts[:1], count - n_starts % count, axis=0)])
-            batch = members(problem, starts)
             for solver, damped in SOLVERS:
                 for jacobian in JACOBIANS:
                     kernel = Kernel(model, integrator, shared_steps=False, jacobian=jacobian, damped=damped)
                     began = time.perf_counter()
-                    out = run_members(kernel, batch, slots, max_iterations=args.max_iterations, polish=False)
-                    out = {k: v[:n_starts] for k, v in out.items()}
+                    out = {k: v[:n_starts] for k, v in run(kernel, starts).items()}
                     seconds = time.perf_counter() - began
-                    converged = out["status"] == 0
-                    ssr = np.sum(out["residuals"] ** 2, axis=1)
-                    reached = (converged & np.all(np.abs(out["theta"] - minimum) <= tolerance, axis=1)
-                               & (ssr <= best_ssr * (1 + 1e-6) + 1e-12))
+                    converged, reached = success(out)
+                    _, restart_reaches = success({k: v[:1] for k, v in run(kernel, data_start).items()})
+                    restarted = ~converged  # what fit(guess=start) redoes from the data-based start
+                    with_restart = reached | (restarted & bool(restart_reaches[0]))
                     statuses = {STATUS[k]: int(np.sum(out["status"] == k)) for k in range(len(STATUS))}
-                    wrong = int(np.sum(converged & ~reached))
+                    elsewhere = converged & ~reached
+                    distance = np.max(np.abs(out["theta"] - minimum) / np.where(stderr > 0, stderr, 1.0), axis=1)
                     row = {"case": label, "spread": f"+/-{spread:.0%}", "solver": solver,
                            "jacobian": "forward mode" if jacobian == "forward" else f"FD h={jacobian:g}",
                            "starts": n_starts, "reached_minimum": int(reached.sum()),
-                           "rate": float(reached.mean()), "reported_converged": int(converged.sum()),
-                           "converged_elsewhere": wrong, "statuses": statuses,
+                           "rate": float(reached.mean()), "with_restart": int(with_restart.sum()),
+                           "rate_with_restart": float(with_restart.mean()),
+                           "reported_converged": int(converged.sum()),
+                           "converged_elsewhere": int(elsewhere.sum()),
+                           "elsewhere_median_stderr": float(np.median(distance[elsewhere])) if elsewhere.any()
+                           else float("nan"),
+                           "statuses": statuses,
                            "median_iterations": float(np.median(out["iterations"][reached])) if reached.any()
                            else float("nan"), "seconds": seconds}
                     rows.append(row)
                     print(f"  {row['spread']:>6s} {solver:20s} {row['jacobian']:14s} "
-                          f"{row['reached_minimum']:4d}/{n_starts} ({row['rate']:.0%}), "
-                          f"{row['reported_converged']} reported converged ({wrong} elsewhere), {statuses}, "
-                          f"{seconds:.1f} s", flush=True)
+                          f"{row['reached_minimum']:4d}/{n_starts} ({row['rate']:.0%}), with restart "
+                          f"{row['with_restart']}/{n_starts} ({row['rate_with_restart']:.0%}); "
+                          f"{elsewhere.sum()} converged elsewhere (median {row['elsewhere_median_stderr']:.2g} "
+                          f"stderr off), {statuses}, {seconds:.1f} s", flush=True)
         rows.append({"case": label, "spread": "data-based", "solver": f"freeflight fit ({own.solver})",
                      "jacobian": "forward mode", "starts": 1, "reached_minimum": int(own_ok), "rate": float(own_ok),
+                     "with_restart": int(own_ok), "rate_with_restart": float(own_ok),
                      "reported_converged": int(own.converged), "converged_elsewhere": int(own.converged and not own_ok),
                      "median_iterations": float(own.iterations),
                      "seconds": float("nan")})
-    columns = ["case", "spread", "solver", "jacobian", "reached_minimum", "starts", "rate", "reported_converged",
-               "converged_elsewhere", "median_iterations"]
+    columns = ["case", "spread", "solver", "jacobian", "starts", "reached_minimum", "rate", "with_restart",
+               "rate_with_restart", "converged_elsewhere", "elsewhere_median_stderr", "median_iterations"]
     print(C.table(rows, columns, "B4: random starts reaching the minimum (goal: >= 99% at +/-20%, >= 95% at "
                                  "+/-50%)"))
     path = C.write("b4_robustness", {"rows": rows, "integration_rtol": args.rtol, "starts": n_starts,

@@ -314,12 +314,18 @@ def _amplitude(x, y, omega, sigma):
 
 
 def _sinusoid_error(x, y, omegas, sigmas):
-    """Squared error and amplitudes of the best (a, b) at every (omega, sigma)."""
-    envelope = np.exp(-np.outer(sigmas, x))[None, :, :]  # (1, D, n)
-    phase = np.outer(omegas, x)[:, None, :]  # (W, 1, n)
-    c, s = envelope * np.cos(phase), envelope * np.sin(phase)
-    cc, ss, cs = (c * c).sum(-1), (s * s).sum(-1), (c * s).sum(-1)
-    cy, sy = (c * y).sum(-1), (s * y).sum(-1)
+    """Squared error and amplitudes of the best (a, b) at every (omega, sigma).
+
+    The normal equations' sums over stations separate into the oscillation (W, n)
+    and the envelope (D, n) factors, so each is one matrix product, not a (W, D, n)
+    array: e.g. sum_n (e cos)^2 = cos^2 @ (e^2)^T.
+    """
+    envelope = np.exp(-np.outer(sigmas, x))  # (D, n)
+    phase = np.outer(omegas, x)  # (W, n)
+    cos, sin = np.cos(phase), np.sin(phase)
+    squared = (envelope**2).T  # (n, D)
+    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared
+    cy, sy = (cos * y) @ envelope.T, (sin * y) @ envelope.T
     det = cc * ss - cs**2
     det = np.where(np.abs(det) > 1e-300, det, np.inf)
     a, b = (ss * cy - cs * sy) / det, (cc * sy - cs * cy) / det
