@@ -45,26 +45,59 @@ from ._simulate import Integrator
 RTOL = 1e-5
 ATOL = 1e-5
 
-# Host-side recorders of the iterations of the solve in progress (see `_verbose`).
-_RECORDERS: list = []
+# The iteration history is kept in the compiled loop's own state, without a host
+# callback (a program with one is never stored by JAX's persistent compilation cache):
+# the inner solver's `verbose` hands the fields of the step being traced (tracers of
+# that same trace) to `_Recording.step` through this list, which stores them.
+_FIELDS: list = []
 
 
-def _record(step, accepted, loss, y):
-    if _RECORDERS:
-        _RECORDERS[-1].append((int(step), int(accepted), float(loss), np.array(y)))
+def _stash(**fields):
+    """`verbose` of a recorded solver: called by optimistix at trace time in each step."""
+    _FIELDS.append(fields)
 
 
 def _silent(**fields):
-    """No iteration log (batch fits)."""
+    """No iteration log."""
 
 
-def _verbose(**fields):
-    """optimistix calls this (at trace time) inside each solver step; it records the
-    step's trial point on the host, which is how `fit` keeps its iteration history
-    without leaving the compiled loop."""
-    jax.debug.callback(
-        _record, fields["num_steps"][1], fields["accepted_steps"][1], fields["loss_this_step"][1], fields["y"][1]
-    )
+class _Recording(optx.AbstractLeastSquaresSolver):
+    """`inner` (whose ``verbose`` is `_stash`), also keeping the trial point, its
+    loss and the step counts of every step in its state (``steps + 1`` slots)."""
+
+    inner: optx.AbstractLeastSquaresSolver
+    steps: int = eqx.field(static=True)
+    rtol: float
+    atol: float
+    norm: Callable
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        slots = self.steps + 1
+        history = dict(count=jnp.asarray(0), step=jnp.zeros(slots, int), accepted=jnp.zeros(slots, int),
+                       loss=jnp.full(slots, jnp.inf), y=jnp.zeros((slots,) + jnp.shape(y)))
+        return self.inner.init(fn, y, args, options, f_struct, aux_struct, tags), history
+
+    def step(self, fn, y, args, options, state, tags):
+        inner, history = state
+        del _FIELDS[:]
+        new_y, inner, aux = self.inner.step(fn, y, args, options, inner, tags)
+        fields, k = _FIELDS.pop(), history["count"]
+        history = dict(count=k + 1, step=history["step"].at[k].set(fields["num_steps"][1]),
+                       accepted=history["accepted"].at[k].set(fields["accepted_steps"][1]),
+                       loss=history["loss"].at[k].set(fields["loss_this_step"][1]),
+                       y=history["y"].at[k].set(fields["y"][1]))
+        return new_y, (inner, history), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return self.inner.terminate(fn, y, args, options, state[0], tags)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+
+def recording(solver, steps: int) -> _Recording:
+    """`solver` (made by `make_solver(..., record=True)`) keeping its history."""
+    return _Recording(solver, steps, solver.rtol, solver.atol, solver.norm)
 
 
 class DampedGaussNewton(optx.AbstractGaussNewton):
@@ -94,7 +127,7 @@ TRUST_REGION = optx.ClassicalTrustRegion(high_cutoff=0.75, high_constant=10.0)
 
 def make_solver(name: str, rtol: float = RTOL, atol: float = ATOL, record: bool = False):
     """The optimistix solver called `name` (see `fit`'s ``solver`` argument)."""
-    verbose = _verbose if record else _silent
+    verbose = _stash if record else _silent
     if name == "damped-gauss-newton":
         return DampedGaussNewton(rtol=rtol, atol=atol, verbose=verbose)
     if name == "gauss-newton":
@@ -139,13 +172,15 @@ def run_solver(objective, solver, arrays, max_steps):
     scale = column_scale(start_jacobian)
     arrays = eqx.tree_at(lambda a: a.scale, arrays, scale)
     solution = optx.least_squares(objective, solver, zeros, arrays, has_aux=True, max_steps=max_steps, throw=False)
+    state, history = solution.state if isinstance(solver, _Recording) else (solution.state, {})
     # The Jacobian at the last accepted point is in the solver's state already
     # (materialised by `scaled_residuals`' JVP): no third copy of the integration.
-    jacobian = solution.state.f_info.jac.as_matrix()
-    residuals = solution.state.f_info.residual
+    jacobian = state.f_info.jac.as_matrix()
+    residuals = state.f_info.residual
     theta = arrays.start + scale * solution.value
     start_ok = jnp.all(jnp.isfinite(start_residuals))
-    return theta, scale, solution.result._value, solution.stats["num_steps"], start_ok, residuals, jacobian / scale
+    return (theta, scale, solution.result._value, solution.stats["num_steps"], start_ok, residuals, jacobian / scale,
+            history)
 
 
 def fit(
@@ -250,15 +285,13 @@ def solve(
     attempts = ["levenberg-marquardt", "damped-gauss-newton"] if solver == "auto" else [solver]
     notes = []
     for attempt in attempts:
-        chosen = make_solver(attempt, record=True) if isinstance(attempt, str) else attempt
+        chosen = recording(make_solver(attempt, record=True), max_iterations) if isinstance(attempt, str) else attempt
         label = attempt if isinstance(attempt, str) else type(attempt).__name__
-        history: list = []
-        _RECORDERS.append(history)
-        try:
-            outputs = run_solver(objective, chosen, arrays, max_iterations)
-        finally:
-            _RECORDERS.pop()
+        *outputs, log = run_solver(objective, chosen, arrays, max_iterations)
         theta, scale, code, steps, start_ok, residuals, jacobian = (np.asarray(o) for o in outputs)
+        log = {k: np.asarray(v) for k, v in log.items()}
+        history = [(int(log["step"][i]), int(log["accepted"][i]), float(log["loss"][i]), log["y"][i])
+                   for i in range(int(log.get("count", 0)))]
         if not start_ok:
             failed = problem.failed_flights(start)
             raise FitError(

@@ -175,7 +175,7 @@ def _run_chunk(chunk, solver_name) -> list[Refit]:
         solved = chunk[0].stand_in or chunk[0].problem
         objective = Objective(solved.model, solved.integrator)
         outputs = _solve_batch(objective, _solver(solver_name), stacked, MAX_STEPS)
-        theta, _, code, steps, start_ok, residuals, jacobian = (np.asarray(o) for o in outputs)
+        theta, _, code, steps, start_ok, residuals, jacobian = (np.asarray(o) for o in outputs[:7])
     except (FreeflightError, ArithmeticError, ValueError, RuntimeError) as error:
         return [Refit(None, error=f"solve failed: {error}") for _ in chunk]
     refits = []
