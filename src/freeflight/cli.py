@@ -539,5 +539,22 @@ def main(argv: list[str] | None = None) -> int:
             return 130
 
 
+def entry() -> int:
+    """The ``freeflight`` console script: `main` with JAX's persistent compilation
+    cache on (``$FREEFLIGHT_CACHE`` or ``~/.cache/freeflight/jax``; set
+    ``FREEFLIGHT_CACHE=off`` to disable), so that every run after the first skips
+    most of the compilation of its fits."""
+    import os
+
+    if os.environ.get("FREEFLIGHT_CACHE", "").lower() not in ("off", "0", "no", "false"):
+        try:
+            from ._batch import enable_compilation_cache
+
+            enable_compilation_cache()
+        except OSError:  # an unwritable home: run uncached
+            pass
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())
