@@ -12,7 +12,8 @@ The floor: the floating-point work of the forward-mode integrations of one fit,
     evaluations x steps x stages x (RHS + p tangent JVPs + RK update) flops,
 
 with the steps of one flight's Tsit5 integration (rtol = atol = 1e-8) measured and
-the evaluations per fit taken from the run (iterations + start + polish). In time,
+the evaluations per fit taken from the run (iterations + the start + the ranking
+of the two Eq. A2 candidates). In time,
 the floor is those flops at the machine's float64 matrix-product rate (measured in
 the same run); `times_floor` says how far the batch is from it.
 
@@ -93,6 +94,7 @@ def worker(n: int, chunk: int | None, seed: int) -> dict:
     warm = min(n, per_call * devices)
     began = time.perf_counter()
     ff.fit_batch("pitch-cubic", flights[:warm], chunk_size=chunk)  # compiles the chunk shape
+    ff.Problem.build(ff.models.get("pitch-cubic"), flights[:1]).starting_values()  # and a rescue's start
     compile_and_first = time.perf_counter() - began
     wall, cpu = time.perf_counter(), time.process_time()
     result = ff.fit_batch("pitch-cubic", flights, chunk_size=chunk)
@@ -144,7 +146,7 @@ def main(argv=None):
     per_evaluation = flops_per_evaluation(steps)
     gflops = matmul_gflops()
     for row in rows:
-        evaluations = row["mean_iterations"] + 1 + 1  # + the start, + the polish's start
+        evaluations = row["mean_iterations"] + 1 + 2  # + the start, + ranking two candidates
         row["floor_mflop_per_fit"] = evaluations * per_evaluation / 1e6
         row["achieved_mflops"] = row["floor_mflop_per_fit"] * row["fits_per_second"]
         # The floor in time: the integrations' flops at the machine's matmul rate.

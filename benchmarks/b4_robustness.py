@@ -55,6 +55,10 @@ from freeflight._batch import STATUS, Kernel, Members, run_members
 from freeflight._simulate import FlightArrays
 
 JACOBIANS = ("forward", 1e-3, 1e-6, 1e-8)
+#: Termination of the corrections (scaled unknowns): stricter than fit_batch's
+#: 1e-5, so that "reached the minimum" is decided by the tolerance below, not by
+#: where a solver happened to stop.
+TERMINATION = 1e-8
 SOLVERS = (("levenberg-marquardt", True), ("plain gauss-newton", False))
 
 
@@ -111,8 +115,7 @@ def main(argv=None):
         data_start = np.repeat(problem.starting_values(None)[None], count, axis=0)
 
         def run(kernel, starts):
-            return run_members(kernel, members(problem, starts), slots, max_iterations=args.max_iterations,
-                               polish=False)
+            return run_members(kernel, members(problem, starts), slots, max_iterations=args.max_iterations)
 
         def success(out):
             ssr = np.sum(out["residuals"] ** 2, axis=1)
@@ -128,7 +131,8 @@ def main(argv=None):
                 starts = np.concatenate([starts, np.repeat(starts[:1], count - n_starts % count, axis=0)])
             for solver, damped in SOLVERS:
                 for jacobian in JACOBIANS:
-                    kernel = Kernel(model, integrator, shared_steps=False, jacobian=jacobian, damped=damped)
+                    kernel = Kernel(model, integrator, shared_steps=False, jacobian=jacobian, damped=damped,
+                                    rtol=TERMINATION, atol=TERMINATION)
                     began = time.perf_counter()
                     out = {k: v[:n_starts] for k, v in run(kernel, starts).items()}
                     seconds = time.perf_counter() - began

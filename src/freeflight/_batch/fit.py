@@ -192,8 +192,7 @@ def fit_batch(
             return table
         starts = _batched_starts(plan, flights, rows, table, lambda s: _members(plan, stacked, s, rows),
                                  lambda members: run_members(dataclasses.replace(kernel, shared_steps=current["shared"]),
-                                                             members, slots, max_iterations=0, devices=devices,
-                                                             polish=False))
+                                                             members, slots, max_iterations=0, devices=devices))
         if starts is None:
             return single_starts(rows)
         vectorised[rows] = True

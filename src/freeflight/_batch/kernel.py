@@ -26,11 +26,12 @@ from .._simulate import FlightArrays, Integrator, solve_flight
 
 #: Termination: a flight has converged when, for every unknown, the Gauss-Newton
 #: correction still to come is below ``RTOL * |theta|`` or moves the residuals by
-#: less than ``ATOL`` degrees (in scaled unknowns). This tests the correction
-#: still to come, where the single fit tests the last step taken; measured, it
-#: lands within ~1e-8 of the minimum for one or two more iterations.
-RTOL = 1e-8
-ATOL = 1e-8
+#: less than ``ATOL`` degrees (in scaled unknowns): the single fit's tolerances
+#: (`freeflight._fit.RTOL`/`ATOL`, a few millionths of a standard error). Tighter
+#: (1e-8, with a per-flight polish after the shared-step pass, as first built) moved
+#: the values by a median 1e-5 (at most 4e-4) standard errors and cost 1.7x the time.
+RTOL = 1e-5
+ATOL = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,15 +187,13 @@ def _evaluate_with(kernel: Kernel, theta, fixed, slots, data):
     return r, jnp.moveaxis(columns, 0, -1), ok & jnp.all(oks, axis=0), whole & jnp.all(wholes)
 
 
-def _evaluate(kernel: Kernel, theta, fixed, slots, data, alone):
-    """As `_evaluate_with`. With shared steps, a failed integration is redone flight
-    by flight, and so is every evaluation when `alone` (a traced bool) is set: one
-    program serves both, so the per-flight polish costs no compilation."""
+def _evaluate(kernel: Kernel, theta, fixed, slots, data):
+    """As `_evaluate_with`. With shared steps, an integration that fails as a whole
+    (its step budget) is redone flight by flight, so the failure stays with the
+    flight that caused it."""
     if not kernel.shared_steps:
         return _evaluate_with(kernel, theta, fixed, slots, data)[:3]
-    b, m, p = theta.shape[0], data.mask[0].size, theta.shape[1]
-    idle = lambda: (jnp.zeros((b, m)), jnp.zeros((b, m, p)), jnp.zeros(b, bool), jnp.asarray(False))  # noqa: E731
-    shared = jax.lax.cond(alone, idle, lambda: _evaluate_with(kernel, theta, fixed, slots, data))
+    shared = _evaluate_with(kernel, theta, fixed, slots, data)
     per_flight = dataclasses.replace(kernel, shared_steps=False)
-    return jax.lax.cond(alone | ~shared[3], lambda: _evaluate_with(per_flight, theta, fixed, slots, data)[:3],
+    return jax.lax.cond(~shared[3], lambda: _evaluate_with(per_flight, theta, fixed, slots, data)[:3],
                         lambda: shared[:3])

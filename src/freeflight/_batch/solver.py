@@ -58,7 +58,7 @@ def _steps(jacobian, r, lam):
     return damped, gauss_newton, s[:, 0]
 
 
-def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone=False, enough=0.0, release=0.0):
+def solve_members(kernel: Kernel, max_iterations, members: Members, slots, release=0.0):
     """Batched differential corrections of every member from ``members.start``.
 
     Pure JAX (jit/shard_map it). The loop's first pass evaluates the start (one
@@ -66,11 +66,7 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone
     one Levenberg-Marquardt (or Gauss-Newton) step for each active member.
     With ``max_iterations=0`` only the start is evaluated.
 
-    `alone` (traced bool): integrate every flight with its own steps even where
-    the kernel shares them. `enough` (traced): also stop a flight once its
-    Gauss-Newton correction would gain less than this fraction of its sum of
-    squares (0: never), for a first pass that a polish will finish. `release`
-    (traced): end the loop once no more than this fraction of the members is still
+    `release` (traced): end the loop once no more than this fraction of the members is still
     active (their status stays max-iterations), so that a few slow flights do not
     hold a whole block; the caller resumes them together.
 
@@ -113,9 +109,8 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone
         return dict(
             s, k=s["k"] + 1, r=r, jac=jac, loss=jnp.where(good, 0.5 * jnp.sum(r**2, axis=1), jnp.inf),
             # Damping 1 in scaled unknowns (unit columns), as the single fit's trust
-            # region starts; a polish starts at a solution: nearly undamped, or weak
-            # directions crawl.
-            lam=jnp.where(alone, 1e-9 * jnp.maximum(largest, 1e-12) ** 2, 1.0),
+            # region starts.
+            lam=jnp.ones(b),
             ceiling=1e16 * jnp.maximum(largest, 1e-12) ** 2,
             active=good, good=good, status=jnp.where(good, _MAX_ITERATIONS, _START_FAILED), scale=scale,
             start=s["start"][index], fixed=s["fixed"][index], data=data_e,
@@ -163,11 +158,11 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, alone
         # What the Gauss-Newton correction would gain: k standard errors away from
         # the minimum, gain / loss ~ k^2 / (n - p).
         gain = s["loss"] - 0.5 * jnp.sum((s["r"] + jnp.einsum("bmp,bp->bm", s["jac"], gauss_newton)) ** 2, axis=1)
-        done = ~starting & s["active"] & (small(gauss_newton, s) | (gain < enough * s["loss"]))
+        done = ~starting & s["active"] & small(gauss_newton, s)
         floor = gain <= FLOOR * s["loss"] + kernel.atol**2
         delta = jnp.where((s["active"] & ~done)[:, None], damped if kernel.damped else gauss_newton, 0.0)
         point = jnp.where(starting, s["start"], s["start"] + s["scale"] * (s["u"] + delta))
-        r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"], alone)
+        r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"])
         return jax.lax.cond(starting, lambda: first(s, r_t, j_t, ok_t), lambda: step(s, delta, done, floor, r_t, j_t, ok_t))
 
     final = jax.lax.while_loop(cond, body, state)
@@ -192,19 +187,11 @@ def _compiled(kernel: Kernel, devices: tuple):
         return jax.jit(block), None
     mesh = Mesh(np.array(devices), ("flights",))
     spec, replicated = PartitionSpec("flights"), PartitionSpec()
-    mapped = jax.shard_map(block, mesh=mesh, in_specs=(replicated, spec, replicated, replicated, replicated, replicated),
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=(replicated, spec, replicated, replicated),
                            out_specs=spec, check_vma=False)
     return jax.jit(mapped), NamedSharding(mesh, spec)
 
 
-#: The shared-step pass stops a flight once its remaining Gauss-Newton gain is
-#: below this fraction of its sum of squares (~4e-3 standard errors from the
-#: minimum); the per-flight polish then needs one or two Gauss-Newton steps.
-POLISH_FROM = 1e-6
-#: The polish stops a flight once its Gauss-Newton gain is below this fraction of
-#: its sum of squares (~1e-6 standard errors), within `POLISH_ITERATIONS`.
-POLISH_TO = 1e-13
-POLISH_ITERATIONS = 6
 #: A chunk ends once no more than this fraction of its flights is still iterating;
 #: those are resumed together afterwards (a few slow flights would otherwise keep
 #: every flight of their chunk iterating: a vmapped loop runs to its slowest member).
@@ -212,14 +199,12 @@ RELEASE = 1 / 32
 
 
 def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int = 100, devices=None,
-                polish: bool = True, release: float = 0.0) -> dict:
+                release: float = 0.0) -> dict:
     """`solve_members` compiled (and sharded over `devices`), results as NumPy.
 
     With shared steps the integrations of a block interact at the level of the
-    integrator's tolerance, which blurs the last digits of the minimum: the shared
-    pass then stops near the minimum (`POLISH_FROM`) and a per-flight polish, from
-    there, finishes every flight with its own steps so that results match single
-    fits (`polish=False` skips it and keeps the shared pass strict).
+    integrator's tolerance (1e-8 relative), far below the termination tolerance:
+    results equal single fits to a few millionths of a standard error.
 
     The member count must be a multiple of the device count; each device fits an
     equal block. In a multi-process run (``jax.process_count() > 1``) `members`
@@ -230,8 +215,8 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     function, sharding = _compiled(kernel, devices)
     slots = tuple(jnp.asarray(s) for s in slots)
 
-    def call(members, iterations, alone, enough, release=0.0):
-        arguments = tuple(jnp.asarray(a) for a in (iterations, alone, enough, release))
+    def call(members, iterations, release):
+        arguments = tuple(jnp.asarray(a) for a in (iterations, release))
         if sharding is not None:  # several processes: one global program
             members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, np.asarray(a)), members)
             out = function(arguments[0], members, slots, *arguments[1:])
@@ -248,16 +233,7 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
             parts.append(function(placed[0][0], part, placed[1], *placed[0][1:]))
         return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
-    polishing = kernel.shared_steps and polish and max_iterations > 0
-    out = call(members, max_iterations, False, POLISH_FROM if polishing else 0.0, release)
-    if not polishing:
-        return out
-    restart = np.where(out["start_ok"][:, None], out["theta"], np.asarray(members.start))
-    polished = call(eqx.tree_at(lambda m: m.start, members, jnp.asarray(restart)), POLISH_ITERATIONS, True, POLISH_TO)
-    better = out["start_ok"] & (out["status"] == _CONVERGED) & (polished["status"] == _CONVERGED)
-    merged = {k: np.where(better.reshape((-1,) + (1,) * (v.ndim - 1)), polished[k], v) for k, v in out.items()}
-    merged["iterations"] = out["iterations"] + np.where(better, polished["iterations"], 0)
-    return merged
+    return call(members, max_iterations, release)
 
 
 def _local(array) -> np.ndarray:
