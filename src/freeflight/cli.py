@@ -464,8 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
                      help="budget of differential corrections (default 100)")
     fit.add_argument("--solver", default="auto", choices=("auto", "levenberg-marquardt", "damped-gauss-newton", "gauss-newton"),
-                     help="differential corrections: auto (damped Gauss-Newton, then Levenberg-Marquardt if "
-                     "that fails; default), gauss-newton (the paper's, undamped) or levenberg-marquardt")
+                     help="differential corrections: auto (Levenberg-Marquardt, then damped Gauss-Newton if "
+                     "that fails; default), levenberg-marquardt, damped-gauss-newton or gauss-newton "
+                     "(the paper's, undamped)")
     fit.set_defaults(run=command_fit)
 
     diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it")
