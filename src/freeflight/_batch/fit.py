@@ -26,10 +26,11 @@ from .solver import _CONVERGED, _MAX_ITERATIONS, RELEASE, STATUS, run_members
 from .starts import _batched_starts, _single_start
 
 #: Flights per chunk and device when `chunk_size` is not given. On a CPU the
-#: cost per fit is lowest near 128 (smaller chunks pay per-step overhead, larger
-#: ones leave the cache and wait longer for their slowest flight; measured in
-#: benchmarks/README.md); an accelerator wants thousands of flights in flight.
-DEFAULT_CHUNK = {"cpu": 128}
+#: cost per fit is lowest near 64 (B3 at N = 2,000: 107, 138, 150-166, 126-140, 88
+#: and 38 fits/s at 16, 32, 64, 128, 256 and 512: smaller chunks pay per-step
+#: overhead, larger ones share finer steps and wait longer for their slowest
+#: flight); an accelerator wants thousands of flights in flight.
+DEFAULT_CHUNK = {"cpu": 64}
 DEFAULT_CHUNK_ACCELERATOR = 8192
 
 
@@ -96,7 +97,7 @@ def fit_batch(
       ``"gauss-newton"`` (the paper's undamped corrections).
     - `integrator`: solver and tolerances of the integration (`Integrator`).
     - `max_iterations`: solver steps per flight.
-    - `chunk_size`: flights per compiled call and device (default 128 on a CPU,
+    - `chunk_size`: flights per compiled call and device (default 64 on a CPU,
       8192 on an accelerator); memory grows linearly with it.
     - `devices`: devices to shard each chunk over (default ``jax.devices()``).
     - `progress`: called on the host as ``progress(done, total)`` (flights) after
