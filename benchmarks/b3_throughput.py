@@ -5,7 +5,10 @@ sees XLA's buffers where tracemalloc would not): the flights are generated (a
 NumPy RK4, not timed), the batch program is compiled on a first batch of the same
 chunk shape, then the full batch is timed from flights to results, starting
 values included. Flights: coefficients 10% around the Gemini truth, amplitudes
-3-15 deg, 24 stations over 5-200 ft, 0.1 deg noise; 6 unknowns each.
+3-15 deg, 24 stations over 5-200 ft, 0.1 deg noise; 6 unknowns each. Side by side,
+what a user would otherwise write: a loop of `freeflight.fit` (40 flights) and a
+loop of SciPy's Levenberg-Marquardt with finite differences (5 flights), from the
+same starting values.
 
 The floor: the floating-point work of the forward-mode integrations of one fit,
 
@@ -111,6 +114,35 @@ def worker(n: int, chunk: int | None, seed: int) -> dict:
     }
 
 
+def loops(n_fit: int = 40, n_scipy: int = 5, seed: int = 0) -> dict:
+    """What a user would otherwise write: a Python loop of single fits, with
+    `freeflight.fit` (compiled once: every flight has the same shape) and with SciPy
+    (`least_squares(method="lm")` + `solve_ivp`, finite differences), both from the
+    starting values `fit_batch` uses, on the same B3 flights."""
+    import warnings
+
+    import freeflight as ff
+    import peers
+
+    warnings.simplefilter("ignore")
+    flights, _ = C.monte_carlo(max(n_fit, n_scipy), seed=seed)
+    batch = ff.fit_batch("pitch-cubic", flights)
+    names = batch.free
+    ff.fit("pitch-cubic", flights[0])  # compiles
+    began = time.perf_counter()
+    fitted = [ff.fit("pitch-cubic", f).converged for f in flights[:n_fit]]
+    fit_seconds = time.perf_counter() - began
+    began = time.perf_counter()
+    scipy = []
+    for i, f in enumerate(flights[:n_scipy]):
+        start = {(n if n in C.COEFFICIENTS else f"{n}[{f.name}]"): v for n, v in zip(names, batch.start[i])}
+        scipy.append(peers.scipy_fit([f], start)["converged"])
+    scipy_seconds = time.perf_counter() - began
+    return {"fit_loop_flights": n_fit, "fit_loop_fits_per_second": n_fit / fit_seconds,
+            "fit_loop_converged": int(sum(fitted)), "scipy_loop_flights": n_scipy,
+            "scipy_loop_fits_per_second": n_scipy / scipy_seconds, "scipy_loop_converged": int(sum(scipy))}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000, 10000])
@@ -119,10 +151,14 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="sizes up to 1,000")
     parser.add_argument("--name", default="b3_throughput", help="results/NAME.json")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--loops", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.worker is not None:
         print(json.dumps(worker(args.worker, args.chunk, args.seed)))
+        return
+    if args.loops:
+        print(json.dumps(loops(seed=args.seed)))
         return
     sizes = [s for s in args.sizes if not args.quick or s <= 1000]
     rows = []
@@ -142,6 +178,16 @@ def main(argv=None):
             rows.append(row)
             print(f"  N = {n:6d}, {row['devices']} device(s): {row['fits_per_second']:8.1f} fits/s, "
                   f"peak RSS {row['peak_rss_mb']:.0f} MB, {row['converged']} converged", flush=True)
+    done = subprocess.run([sys.executable, __file__, "--loops", "--seed", str(args.seed)], capture_output=True,
+                          text=True)
+    if done.returncode:
+        print(done.stderr[-3000:], file=sys.stderr)
+        raise SystemExit("B3 loop baseline failed")
+    baseline = json.loads(done.stdout.strip().splitlines()[-1])
+    print(f"  a loop of freeflight.fit: {baseline['fit_loop_fits_per_second']:.1f} fits/s "
+          f"({baseline['fit_loop_converged']}/{baseline['fit_loop_flights']} converged); a loop of SciPy LM: "
+          f"{baseline['scipy_loop_fits_per_second']:.2f} fits/s ({baseline['scipy_loop_converged']}/"
+          f"{baseline['scipy_loop_flights']})", flush=True)
     steps = one_flight_steps()
     per_evaluation = flops_per_evaluation(steps)
     gflops = matmul_gflops()
@@ -160,7 +206,7 @@ def main(argv=None):
           f"= {per_evaluation / 1e3:.0f} kflop per forward-mode evaluation")
     print(f"machine: {gflops:.1f} GFLOP/s float64 on a {1500}x{1500} NumPy matrix product")
     path = C.write(args.name, {"rows": rows, "one_flight_steps": steps, "flops_per_evaluation": per_evaluation,
-                               "matmul_gflops": gflops})
+                               "matmul_gflops": gflops, "loops": baseline})
     print(f"wrote {path}")
 
 
