@@ -119,3 +119,22 @@ def test_result_never_carries_nan_and_serialises():
     frame = result.to_dataframe()
     assert set(frame.index) == set(result.parameters)
     assert "C3" in result.summary()
+
+
+def test_the_compiled_solve_keeps_its_log_without_a_host_callback():
+    """A program with a host callback is never stored by JAX's persistent compilation
+    cache; the iteration log lives in the loop's state instead. (equinox's runtime
+    checks are callbacks too: `enable_compilation_cache` turns them into NaNs.)"""
+    import equinox as eqx
+
+    from freeflight import _fit
+
+    flights = decay_flights()
+    problem = ff.Problem.build(DECAY, flights)
+    start = problem.starting_values({"k": 1e-3})
+    arrays = problem.arrays(start, np.ones_like(start))
+    solver = _fit.recording(_fit.make_solver("levenberg-marquardt", record=True), 20)
+    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(_fit.Objective(DECAY, problem.integrator), solver, arrays, 20)[0]
+    assert "debug_callback" not in str(jaxpr)
+    result = ff.fit(DECAY, flights, guess={"k": 1e-3})
+    assert result.converged and len(result.log) >= 2 and result.sd_history[-1] < result.sd_history[0]
