@@ -128,14 +128,10 @@ def _profile(model, flight, name):
     return profile_x, values
 
 
-def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x, constants, knots, splines):
-    """One flight integrated from x = 0 and observed at stations `x`.
-
-    `coefficients` and `initial` are vectors ordered as ``model.coefficients`` and
-    ``model.states``. Returns ``(states (S, n_states), observed (S, C), result)``;
-    both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
-    diffrax's status code.
-    """
+def flight_functions(model: Model, coefficients, constants, knots, splines):
+    """``(rhs(s, y), observe(s, y))`` of one flight: the model's vector field and
+    observation on state vectors (ordered as ``model.states``), with the flight's
+    coefficients (ordered as ``model.coefficients``), constants and profiles."""
     coef = dict(zip(model.coefficients, coefficients))
 
     def inputs_at(s):
@@ -144,7 +140,7 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
             inputs[name] = evaluate_spline(knots[p], splines[p], s)
         return inputs
 
-    def rhs(s, y, args):
+    def rhs(s, y):
         derivatives = model.vector_field(s, dict(zip(model.states, y)), coef, inputs_at(s))
         check_vector_field_output(model, derivatives)
         return jnp.stack([jnp.asarray(derivatives[name], dtype=y.dtype) for name in model.states])
@@ -153,8 +149,32 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
         observed = model.observation(s, dict(zip(model.states, y)), coef, inputs_at(s))
         return jnp.stack([jnp.asarray(observed[c], dtype=y.dtype) for c in model.channel_names])
 
+    return rhs, observe
+
+
+def blow_up_limit(model: Model, integrator: Integrator, initial):
+    """``(bounded, limit)``: which states count (not in ``model.unbounded``), and the
+    magnitude past which an integration from `initial` (``(..., n_states)``: one
+    limit per row) has blown up: `Integrator.blow_up` times 1 + the largest bounded
+    initial state."""
     bounded = np.array([s not in model.unbounded for s in model.states])
-    limit = integrator.blow_up * (1.0 + jnp.max(jnp.where(bounded, jnp.abs(initial), 0.0)))
+    return bounded, integrator.blow_up * (1.0 + jnp.max(jnp.where(bounded, jnp.abs(initial), 0.0), axis=-1))
+
+
+def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x, constants, knots, splines):
+    """One flight integrated from x = 0 and observed at stations `x`.
+
+    `coefficients` and `initial` are vectors ordered as ``model.coefficients`` and
+    ``model.states``. Returns ``(states (S, n_states), observed (S, C), result)``;
+    both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
+    diffrax's status code.
+    """
+    field, observe = flight_functions(model, coefficients, constants, knots, splines)
+
+    def rhs(s, y, args):
+        return field(s, y)
+
+    bounded, limit = blow_up_limit(model, integrator, initial)
     solution = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
         integrator.solver,

@@ -20,9 +20,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._interpolate import evaluate_spline
-from .._model import Model, check_vector_field_output
-from .._simulate import FlightArrays, Integrator, solve_flight
+from .._model import Model
+from .._simulate import FlightArrays, Integrator, blow_up_limit, flight_functions, solve_flight
 
 #: Termination: a flight has converged when, for every unknown, the Gauss-Newton
 #: correction still to come is below ``RTOL * |theta|`` or moves the residuals by
@@ -72,30 +71,27 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
-    integrated at least as accurately as alone; a flight that blows up (non-finite
-    or beyond `BLOWN_UP`) is frozen and fails alone. Returns ``(observed (n, S, C),
-    ok)``: observed ``inf`` for a failed flight, `ok` False when the integration
-    as a whole failed (step budget).
+    integrated at least as accurately as alone; a flight that blows up (non-finite,
+    or past the single fit's `blow_up_limit`) is frozen and fails alone. Returns
+    ``(observed (n, S, C), ok)``: observed ``inf`` for a failed flight, `ok` False
+    when the integration as a whole failed (step budget).
     """
-    names = model.states
-
-    def inputs_at(s, k, kn, sp):
-        inputs = {name: k[i] for i, name in enumerate(model.constants)}
-        for i, name in enumerate(model.profiles):
-            inputs[name] = evaluate_spline(kn[i], sp[i], s)
-        return inputs
-
     def one_rhs(s, y, c, k, kn, sp):
-        derivatives = model.vector_field(s, dict(zip(names, y)), dict(zip(model.coefficients, c)),
-                                         inputs_at(s, k, kn, sp))
-        check_vector_field_output(model, derivatives)
-        return jnp.stack([jnp.asarray(derivatives[name], dtype=y.dtype) for name in names])
+        return flight_functions(model, c, k, kn, sp)[0](s, y)
+
+    # The single fit's blow-up rule (`blow_up_limit`), per flight: a flight past it
+    # is frozen where it is (and fails below) instead of dragging every flight's
+    # steps to nothing.
+    bounded, limits = blow_up_limit(model, integrator, initial)
+
+    def alive(ys):  # (n, ..., n_states) -> (n,)
+        size = jnp.where(bounded, jnp.abs(ys), 0.0).reshape(ys.shape[0], -1)
+        return jnp.all(jnp.isfinite(ys).reshape(ys.shape[0], -1), axis=1) & (jnp.max(size, axis=1) < limits)
 
     def rhs(s, ys, args):
         derivatives = jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
-        # A flight that blows up is frozen where it is (and fails below) instead of
-        # dragging every flight's steps to nothing.
-        return jnp.where(_alive(ys) & jnp.all(jnp.isfinite(derivatives), axis=1, keepdims=True), derivatives, 0.0)
+        keep = alive(ys) & jnp.all(jnp.isfinite(derivatives), axis=1)
+        return jnp.where(keep[:, None], derivatives, 0.0)
 
     def worst_flight(error):  # error: (n, n_states), already scaled by atol + rtol |y|
         error = jnp.where(jnp.isfinite(error), error, 0.0)
@@ -117,25 +113,13 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
     ys = jnp.swapaxes(solution.ys, 0, 1)  # (n, S, n_states)
 
     def observe(s, y, c, k, kn, sp):
-        observed = model.observation(s, dict(zip(names, y)), dict(zip(model.coefficients, c)),
-                                     inputs_at(s, k, kn, sp))
-        return jnp.stack([jnp.asarray(observed[ch], dtype=y.dtype) for ch in model.channel_names])
+        return flight_functions(model, c, k, kn, sp)[1](s, y)
 
     per_station = jax.vmap(observe, in_axes=(0, 0, None, None, None, None))
     observed = jax.vmap(per_station, in_axes=(None, 0, 0, 0, 0, 0))(x, ys, coefficients, constants, knots, splines)
     ok = solution.result == diffrax.RESULTS.successful
-    flight_ok = ok & jnp.all(_alive(jnp.reshape(ys, (ys.shape[0], -1))), axis=1) \
-        & jnp.all(jnp.isfinite(observed), axis=(1, 2))
+    flight_ok = ok & alive(ys) & jnp.all(jnp.isfinite(observed), axis=(1, 2))
     return jnp.where(flight_ok[:, None, None], observed, jnp.inf), ok
-
-
-#: A state beyond this magnitude marks a flight's integration as blown up.
-BLOWN_UP = 1e10
-
-
-def _alive(ys):
-    """Per row of `ys` (flights x values): finite and not blown up, keepdims."""
-    return jnp.all(jnp.isfinite(ys) & (jnp.abs(ys) < BLOWN_UP), axis=-1, keepdims=True)
 
 
 def _residuals(kernel: Kernel, theta, fixed, slots, data: FlightArrays):
