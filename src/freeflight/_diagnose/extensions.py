@@ -176,6 +176,11 @@ def _estimate(after, name):
     return p.value, (p.stderr if p.stderr is not None else math.nan)
 
 
+def _added_values(before, after) -> str:
+    """The unknowns `after` added to `before`, with their values, as text."""
+    return ", ".join(_value_text(after, n) for n in added_names(before, after) if n in after.parameters)
+
+
 def _value_text(after, name) -> str:
     value, stderr = _estimate(after, name)
     unit = after.model.units.get(after.parameters[name].base, "")
@@ -280,8 +285,7 @@ class Trim(_Release):
     description = "free the trim terms fixed at 0"
 
     def describe(self, before, after, target):
-        added = [n for n in added_names(before, after) if n in after.parameters]
-        values = ", ".join(_value_text(after, n) for n in added)
+        values = _added_values(before, after)
         return f"the body is trimmed: a trim moment the model held at 0 is present ({values})"
 
 
@@ -291,8 +295,7 @@ class Magnus(_Release):
     description = "free a Magnus moment held at 0"
 
     def describe(self, before, after, target):
-        added = [n for n in added_names(before, after) if n in after.parameters]
-        values = ", ".join(_value_text(after, n) for n in added)
+        values = _added_values(before, after)
         return f"a Magnus moment (proportional to spin times angle) is present, {values}"
 
 
