@@ -48,3 +48,14 @@ def test_extrapolation_of_rows_equals_one_row_at_a_time():
     assert together.shape == (len(ALPHA),)
     for b, row in enumerate(ALPHA):
         assert together[b] == pytest.approx(_start.extrapolate_to_origin(STATIONS, row), rel=1e-12)
+
+
+def test_carry_back_from_one_station_per_flight_equals_one_flight_at_a_time():
+    coefficients = dict(GEMINI)
+    state = {"alpha": ALPHA[:, 0], "dalpha": np.linspace(-0.2, 0.3, len(ALPHA))}
+    x_from = np.linspace(0.0, 12.0, len(ALPHA))  # the first flight starts at x = 0 already
+    together = _start.carry_back(MODEL, coefficients, state, x_from)
+    for b in range(len(ALPHA)):
+        alone = _start.carry_back(MODEL, coefficients, {k: float(v[b]) for k, v in state.items()}, float(x_from[b]))
+        for name in MODEL.states:
+            assert together[name][b] == pytest.approx(alone[name], rel=1e-13, abs=1e-13)

@@ -118,7 +118,7 @@ def default_start(model, flights, fixed):
 CARRY_BACK_STEPS = 64
 
 
-def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int = CARRY_BACK_STEPS) -> dict:
+def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARRY_BACK_STEPS) -> dict:
     """Integrate `state` of a model without known inputs from `x_from` back to x = 0.
 
     **Arguments:**
@@ -126,7 +126,7 @@ def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int
     - `coefficients`: ``{name: value}``; `state`: ``{state name: value}`` at
       `x_from` (ft). A value is a number, or a ``(B,)`` array to carry B flights
       back together (the vector field must then work elementwise on arrays, as
-      NumPy and `jax.numpy` expressions do).
+      NumPy and `jax.numpy` expressions do); `x_from` likewise (one station per flight).
 
     **Returns:** the state at x = 0 by name: floats, or ``(B,)`` arrays; a flight
     whose integration overflows keeps its state at `x_from`.
@@ -136,11 +136,12 @@ def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int
     accurate to ~1e-10. About 1 ms for one flight and 2 ms for 128 (`pitch-cubic`),
     with nothing to compile for a starting value.
     """
-    if x_from == 0:
+    x_from = np.asarray(x_from, dtype=float)
+    if not np.any(x_from):
         return state
     coef = {c: float(v) if np.ndim(v) == 0 else np.asarray(v, dtype=float) for c, v in coefficients.items()}
-    initial = np.stack(np.broadcast_arrays(*(np.asarray(state[s], dtype=float) for s in model.states)))
-    h = -float(x_from) / steps
+    initial = np.stack(np.broadcast_arrays(*(np.asarray(state[s], dtype=float) for s in model.states), x_from)[:-1])
+    h = -x_from / steps
 
     def rhs(x, y):
         d = model.vector_field(x, dict(zip(model.states, y)), coef, {})
@@ -149,7 +150,7 @@ def carry_back(model, coefficients: dict, state: dict, x_from: float, steps: int
             derivatives[i] = d[s]  # broadcasts a derivative that is the same for every flight
         return derivatives
 
-    x, y = float(x_from), initial
+    x, y = x_from if x_from.ndim else float(x_from), initial
     with np.errstate(over="ignore", invalid="ignore"):  # a poor candidate may overflow: checked below
         for _ in range(steps):
             k1 = rhs(x, y)
@@ -260,12 +261,13 @@ def _eq_a2(model, flights, fixed):
     if not values["C3"] > 0:  # not oscillatory: no useful estimate
         return {}
     start = dict(values)
-    for f, flight, x1 in blocks:
-        a1, k = solution[2 * f], solution[2 * f + 1]
-        da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
-        state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, float(x1))
-        start[f"alpha0[{flight.name}]"] = float(state["alpha"])
-        start[f"dalpha0[{flight.name}]"] = float(state["dalpha"])
+    index = np.array([f for f, _, _ in blocks])
+    a1, k = solution[2 * index], solution[2 * index + 1]
+    da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
+    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, _, x1 in blocks]))
+    for b, (_, flight, _) in enumerate(blocks):
+        start[f"alpha0[{flight.name}]"] = float(state["alpha"][b])
+        start[f"dalpha0[{flight.name}]"] = float(state["dalpha"][b])
     return start
 
 
