@@ -66,10 +66,10 @@ def test_starting_values_that_do_not_integrate_raise_fit_error():
 
 # Guesses from which the corrections fail: one that does not integrate (run585 passes
 # the separatrix of the softening moment), one 20% off that LM alone does not bring
-# home within 10 iterations.
+# home within 12 iterations (the data-based start needs 11).
 FAILING_GUESSES = [
     pytest.param({"C3": -50.0, "C4": 1.0}, "does not integrate", {}, id="not-integrating"),
-    pytest.param({**GEMINI, "C3": GEMINI["C3"] * 0.8}, "did not converge", {"max_iterations": 10},
+    pytest.param({**GEMINI, "C3": GEMINI["C3"] * 0.8}, "did not converge", {"max_iterations": 12},
                  id="not-converging"),
 ]
 
@@ -138,3 +138,42 @@ def test_the_compiled_solve_keeps_its_log_without_a_host_callback():
     assert "debug_callback" not in str(jaxpr)
     result = ff.fit(DECAY, flights, guess={"k": 1e-3})
     assert result.converged and len(result.log) >= 2 and result.sd_history[-1] < result.sd_history[0]
+
+
+def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integration(monkeypatch):
+    """`solve` given every candidate start picks the one `starting_values` picks (the
+    smallest sum of squares), and tracing it runs the forward-mode integration's
+    Python once (each trace costs ~1 s of a fresh process's first fit)."""
+    from freeflight import _fit, _problem
+
+    flights = gemini_flights(seed=2)
+    unique = ff.Integrator(rtol=1.2345e-6, atol=1.2345e-6)  # nothing traced with it yet
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights, integrator=unique)
+    candidates = problem.start_candidates()
+    assert len(candidates) >= 2
+    traced = []
+    original = _problem.solve_flight
+    monkeypatch.setattr(_problem, "solve_flight", lambda *args: (traced.append(1), original(*args))[1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        ranked = ff.solve(problem, candidates, solver="levenberg-marquardt")
+        chosen = ff.solve(problem, problem.starting_values(), solver="levenberg-marquardt")
+    assert len(traced) == 1
+    assert ranked.sd_history == chosen.sd_history
+    assert ranked.values == chosen.values
+
+
+def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_rounding():
+    """At the minimum the next correction changes the sum of squares by rounding only;
+    `_fit.TrustRegion` accepts it as negligible and the fit ends (optimistix's own
+    ratio test rejected 14 such steps in a row here, each an integration)."""
+    from freeflight import _fit
+
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
+    candidates = problem.start_candidates()
+    solver = _fit.recording(_fit.make_solver("levenberg-marquardt", record=True), 100)
+    *outputs, log = _fit.run_solver(_fit.Objective(problem.model, problem.integrator), solver,
+                                    problem.arrays(candidates, np.ones(candidates.shape[1])), 100)
+    steps, accepted = int(log["count"]), np.asarray(log["accepted"])[: int(log["count"])]
+    assert int(outputs[2]) == 0  # converged
+    assert steps - (accepted[-1] + 1) <= 2, accepted  # at most two rejected trial points in all

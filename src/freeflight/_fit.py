@@ -122,7 +122,27 @@ class DampedGaussNewton(optx.AbstractGaussNewton):
 #: 0.99), shrunk fourfold below 1/100. Measured on the Gemini problem: from the
 #: data-based start 10 iterations instead of 21; from 40 random starts 20% off, the
 #: same 36 reach the minimum, in a median 11 iterations instead of 15.
-TRUST_REGION = optx.ClassicalTrustRegion(high_cutoff=0.75, high_constant=10.0)
+class TrustRegion(optx.ClassicalTrustRegion):
+    """`optx.ClassicalTrustRegion`, also accepting a step whose actual and predicted
+    changes of the sum of squares are both below `negligible` of it (MINPACK's
+    ``ftol`` test). At the minimum the next correction is ~1e-11 and its actual
+    change pure rounding (~1e-14 relative), which fails the ratio test half the
+    time: measured on the Gemini problem, 14 rejected steps (each a forward-mode
+    integration) before optimistix's termination test was met. Accepted, its
+    negligible step meets that test at once. A step this small is worth under
+    ~1e-4 standard errors."""
+
+    negligible: float = 1e-10
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
+        f = f_info.as_min()
+        predicted = self.predict_reduction(jax.tree.map(jnp.subtract, y_eval, y), f_info)
+        negligible = (jnp.abs(f_eval_info.as_min() - f) <= self.negligible * f) & (-predicted <= self.negligible * f)
+        return step_size, accept | negligible, result, new_state
+
+
+TRUST_REGION = TrustRegion(high_cutoff=0.75, high_constant=10.0)
 
 
 def make_solver(name: str, rtol: float = RTOL, atol: float = ATOL, record: bool = False):
@@ -160,27 +180,41 @@ def column_scale(jacobian):
 
 @eqx.filter_jit
 def run_solver(objective, solver, arrays, max_steps):
-    """One compiled differential-corrections solve from ``arrays.start``.
+    """One compiled differential-corrections solve.
 
-    Scales the unknowns by the Jacobian at the start, solves, and returns the
-    solution with what the result needs: ``(theta, scale, code, steps, start_ok,
-    residuals, jacobian)``, the Jacobian with respect to theta at the solution.
+    ``arrays.start`` is one start ``(p,)`` or candidates ``(K, p)``: each candidate's
+    residuals and Jacobian are evaluated (one forward-mode integration each), and the
+    one with the smallest sum of squares starts the corrections, its Jacobian scaling
+    the unknowns. Returns what the result needs: ``(theta, scale, code, steps,
+    start_ok, residuals, jacobian, start, history)``, the Jacobian with respect to
+    theta at the solution, `start` the candidate used.
     """
     model, integrator = objective.model, objective.integrator
-    zeros = jnp.zeros_like(arrays.start)
-    start_jacobian, start_residuals = _jacobian_at(model, integrator, zeros, arrays)
-    scale = column_scale(start_jacobian)
-    arrays = eqx.tree_at(lambda a: a.scale, arrays, scale)
+    candidates = jnp.reshape(arrays.start, (-1, arrays.start.shape[-1]))
+    zeros = jnp.zeros(candidates.shape[1])
+    ones = jnp.ones(candidates.shape[1])
+
+    def at(start):
+        return _jacobian_at(model, integrator, zeros, eqx.tree_at(lambda a: (a.start, a.scale), arrays, (start, ones)))
+
+    # Traced under the empty abstract mesh that optimistix's closure-converted
+    # objective is evaluated under, so that the solver loop's linearisations reuse
+    # this trace of the forward-mode integration (otherwise traced twice, ~1 s each).
+    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
+        jacobians, residuals = jax.lax.map(lambda start: at(start), candidates)
+    ssr = jnp.sum(residuals**2, axis=1)
+    best = jnp.argmin(jnp.where(jnp.isfinite(ssr), ssr, jnp.inf))
+    start, start_ok = candidates[best], jnp.isfinite(ssr[best])
+    scale = column_scale(jacobians[best])
+    arrays = eqx.tree_at(lambda a: (a.start, a.scale), arrays, (start, scale))
     solution = optx.least_squares(objective, solver, zeros, arrays, has_aux=True, max_steps=max_steps, throw=False)
     state, history = solution.state if isinstance(solver, _Recording) else (solution.state, {})
     # The Jacobian at the last accepted point is in the solver's state already
     # (materialised by `scaled_residuals`' JVP): no third copy of the integration.
     jacobian = state.f_info.jac.as_matrix()
-    residuals = state.f_info.residual
-    theta = arrays.start + scale * solution.value
-    start_ok = jnp.all(jnp.isfinite(start_residuals))
-    return (theta, scale, solution.result._value, solution.stats["num_steps"], start_ok, residuals, jacobian / scale,
-            history)
+    theta = start + scale * solution.value
+    return (theta, scale, solution.result._value, solution.stats["num_steps"], start_ok, state.f_info.residual,
+            jacobian / scale, start, history)
 
 
 def fit(
@@ -233,26 +267,26 @@ def fit(
     problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
                             integrator=integrator)
     options = dict(solver=solver, max_iterations=max_iterations, on_iteration=on_iteration)
-    start = problem.starting_values(guess)
+    start = problem.start_candidates(guess)
     if not guess or not restart:
         return solve(problem, start, **options)
     return _with_restart(problem, start, options)
 
 
 def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResult:
-    """The fit from the guess `start`; if it fails, the better of it and the fit
-    from the data-based start (the paper's Appendix: starting values from the data
-    are what make the corrections converge from a poor guess)."""
+    """The fit from the guess `start` (candidates ``(K, p)``); if it fails, the better
+    of it and the fit from the data-based start (the paper's Appendix: starting
+    values from the data are what make the corrections converge from a poor guess)."""
     try:
         first, why = solve(problem, start, **options), None
-    except FitError:
-        first, why = None, f"it does not integrate for {', '.join(problem.failed_flights(start)) or '?'}"
+    except FitError:  # every candidate failed, the first among them
+        first, why = None, f"it does not integrate for {', '.join(problem.failed_flights(start[0])) or '?'}"
     if first is not None:
         if first.converged:
             return first
         why = f"it did not converge: {first.status}"
-    data_start = problem.starting_values(None)
-    if np.allclose(data_start, start, rtol=1e-12, atol=0):
+    data_start = problem.start_candidates(None)
+    if data_start.shape == start.shape and np.allclose(data_start, start, rtol=1e-12, atol=0):
         if first is None:
             raise FitError(f"the starting values do not integrate ({why}); give better guesses (guess={{...}})")
         return first
@@ -278,9 +312,11 @@ def solve(
     max_iterations: int = 100,
     on_iteration: Callable[[IterationRecord], None] | None = None,
 ) -> FitResult:
-    """Differential corrections for a built `Problem` from `start` (free values)."""
-    start = np.asarray(start, dtype=float)
-    arrays = problem.arrays(start, np.ones_like(start))
+    """Differential corrections for a built `Problem` from `start`: free values
+    ``(p,)``, or candidates ``(K, p)`` (`Problem.start_candidates`) of which the one
+    closest to the data starts, chosen inside the compiled solve."""
+    candidates = np.asarray(start, dtype=float)
+    arrays = problem.arrays(candidates, np.ones(candidates.shape[-1]))
     objective = Objective(problem.model, problem.integrator)
     attempts = ["levenberg-marquardt", "damped-gauss-newton"] if solver == "auto" else [solver]
     notes = []
@@ -288,7 +324,7 @@ def solve(
         chosen = recording(make_solver(attempt, record=True), max_iterations) if isinstance(attempt, str) else attempt
         label = attempt if isinstance(attempt, str) else type(attempt).__name__
         *outputs, log = run_solver(objective, chosen, arrays, max_iterations)
-        theta, scale, code, steps, start_ok, residuals, jacobian = (np.asarray(o) for o in outputs)
+        theta, scale, code, steps, start_ok, residuals, jacobian, start = (np.asarray(o) for o in outputs)
         log = {k: np.asarray(v) for k, v in log.items()}
         history = [(int(log["step"][i]), int(log["accepted"][i]), float(log["loss"][i]), log["y"][i])
                    for i in range(int(log.get("count", 0)))]

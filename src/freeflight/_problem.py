@@ -211,6 +211,13 @@ class Problem:
         data-based start, else defaults (observed states from the first stations,
         held value or 0 for coefficients). A model's ``start`` may return several
         candidates; the one that simulates closest to the data wins."""
+        starts = self.start_candidates(guess)
+        return starts[0] if len(starts) == 1 else min(starts, key=self._ssr)
+
+    def start_candidates(self, guess: Mapping[str, float] | None = None) -> np.ndarray:
+        """The candidate starts ``(K, p)`` that `starting_values` chooses among (one
+        row per candidate of the model's ``start``, the guess filled in on each);
+        `solve` takes them as they are and chooses inside its compiled program."""
         layout = self.layout
         chosen: dict[str, float] = {}
         for given, value in dict(guess or {}).items():
@@ -241,10 +248,9 @@ class Problem:
                 values.append(next((float(v) for v in options if v is not None and np.isfinite(v)), 0.0))
             return np.array(values, dtype=float)
 
-        starts = [assemble(c) for c in candidates]
-        if len(starts) == 1:
-            return starts[0]
-        return min(starts, key=self._ssr)
+        starts = np.array([assemble(c) for c in candidates])
+        first = np.unique(starts, axis=0, return_index=True)[1]
+        return starts[np.sort(first)]
 
     def _ssr(self, theta) -> float:
         """Sum of squared residuals at `theta` (inf where an integration fails)."""
