@@ -22,6 +22,11 @@ GEMINI_NOISE = 0.74
 TRICYCLIC = {"p": 0.05, "A1": 0.004, "A2": 0.01, "A3": 0.002, "A4": -0.001}
 TRICYCLIC_IC = {"alpha0": 5.0, "dalpha0": 0.1, "beta0": -3.0, "dbeta0": 0.2}
 TRICYCLIC_IX_IY = 0.6
+#: Relative accuracy to which noise-free data give back their truth with the default
+#: integration tolerance (rtol = atol = 1e-6; measured on the tricyclic cases: 5e-6).
+#: The fit minimises the discretised sum of squares, so this is the integration's
+#: error, not the method's: at rtol 1e-8 the same fits recover 5e-8.
+RECOVERY = 2e-5
 
 
 def gemini_flights(seed=0, noise=GEMINI_NOISE, stations=24, length=200.0, truth=GEMINI, first=5.0,

@@ -23,7 +23,7 @@ import pytest
 
 import freeflight as ff
 import reference_equations as ref
-from problems import TRICYCLIC_IC, offset_guess
+from problems import RECOVERY, TRICYCLIC_IC, offset_guess
 
 LENGTH = 200.0
 STATIONS = np.linspace(0.0, LENGTH, 41)  # measured
@@ -75,14 +75,14 @@ def test_density_profile_falls_by_three(flight):
 
 def test_tricyclic_density_recovers_every_coefficient_from_its_own_start(density_fit):
     """No guess: the model's start (the constant-density estimate over the mean
-    density) is enough; every one of the nine unknowns to 1e-6 relative, and the sd
+    density) is enough; every one of the nine unknowns to `RECOVERY` relative, and the sd
     falls to 0.002 deg or below (paper: 4.99, 1.37, 0.13, 0.002 deg)."""
     result = density_fit
     assert result.converged, result.message
     truth = {**TRUTH, **{f"{k}[case3]": v for k, v in TRICYCLIC_IC.items()}}
     assert set(result.free) == set(truth)
     for name, value in truth.items():
-        assert result.parameters[name].value == pytest.approx(value, rel=1e-6), name
+        assert result.parameters[name].value == pytest.approx(value, rel=RECOVERY), name
     assert result.sd <= 0.002
     assert result.sd_history[0] > 1.0  # the start is an average, far from the motion
     assert all(b <= a * (1 + 1e-9) for a, b in zip(result.sd_history, result.sd_history[1:]))
@@ -95,7 +95,7 @@ def test_tricyclic_density_from_twenty_percent_off(flight, seed):
     result = ff.fit("tricyclic-density", flight, guess=guess)
     assert result.converged, result.message
     for name, value in TRUTH.items():
-        assert result.parameters[name].value == pytest.approx(value, rel=1e-6), name
+        assert result.parameters[name].value == pytest.approx(value, rel=RECOVERY), name
     assert result.sd <= 0.002
 
 

@@ -53,7 +53,8 @@ def test_scaling_units_scales_coefficients_as_the_equations_say(factor):
         base = parameter.base
         expected = parameter.value / factor ** POWERS[base]
         assert result.parameters[name].value == pytest.approx(expected, rel=1e-4), name
-    assert result.sd == pytest.approx(reference().sd, rel=1e-6)
+    # atol does not scale with the units: the step sequences differ (integration error).
+    assert result.sd == pytest.approx(reference().sd, rel=1e-5)
 
 
 def test_station_order_in_the_file_does_not_change_the_fit(tmp_path):

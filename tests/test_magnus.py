@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 import freeflight as ff
 from freeflight._coefficients import Reference, coefficients
-from problems import TRICYCLIC, TRICYCLIC_IC, TRICYCLIC_IX_IY
+from problems import RECOVERY, TRICYCLIC, TRICYCLIC_IC, TRICYCLIC_IX_IY
 
 STATIONS = np.linspace(0.0, 200.0, 41)
 MAGNUS = 0.02
@@ -62,7 +62,7 @@ def test_freed_magnus_is_recovered(freed):
     assert "M" in freed.free
     truth = {**TRICYCLIC, "M": MAGNUS, **{f"{k}[magnus]": v for k, v in TRICYCLIC_IC.items()}}
     for name, value in truth.items():
-        assert freed.parameters[name].value == pytest.approx(value, rel=1e-6), name
+        assert freed.parameters[name].value == pytest.approx(value, rel=RECOVERY), name
     assert freed.sd < 1e-4
 
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 import freeflight as ff
-from problems import GEMINI, GEMINI_NOISE, TRICYCLIC, TRICYCLIC_IC, gemini_flights, offset_guess, tricyclic_flight
+from problems import GEMINI, GEMINI_NOISE, RECOVERY, TRICYCLIC, TRICYCLIC_IC, gemini_flights, offset_guess, tricyclic_flight
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_case1_linear_tricyclic_recovers_all_nine_unknowns(seed):
-    """Every one of the nine unknowns starts >= 20% off; the fit recovers all to 1e-6
+    """Every one of the nine unknowns starts >= 20% off; the fit recovers all to RECOVERY
     relative, the sd falls to <= 0.001 deg within 8 iterations (paper: 7.33, 2.97, 0.92,
     0.104, 0.001 deg)."""
     flight = tricyclic_flight()
@@ -19,7 +19,7 @@ def test_case1_linear_tricyclic_recovers_all_nine_unknowns(seed):
     result = ff.fit("tricyclic", flight, guess=guess)
     assert result.converged, result.message
     for name, value in {**TRICYCLIC, **{f"{k}[case1]": v for k, v in TRICYCLIC_IC.items()}}.items():
-        assert result.parameters[name].value == pytest.approx(value, rel=1e-6), name
+        assert result.parameters[name].value == pytest.approx(value, rel=RECOVERY), name
     assert result.sd <= 0.001
     first_below = next(i for i, sd in enumerate(result.sd_history) if sd <= 0.001)
     assert first_below <= 8, result.sd_history

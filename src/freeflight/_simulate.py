@@ -34,7 +34,11 @@ class Integrator:
 
     - `solver`: a diffrax solver; adaptive explicit Runge-Kutta (default `Tsit5`).
     - `rtol`, `atol`: step-size controller tolerances. The defaults keep the
-      integration error near 1e-7 deg, far below range measurement noise (~0.1 deg).
+      integration error near 1e-4 deg (measured on the four Gemini flights: at most
+      7e-5 deg against a 1e-12 integration), a thousandth of range measurement
+      noise (~0.1 deg); fitted values then lie within 5e-5 standard errors of the
+      1e-12 fit's, at 2.4x fewer steps than 1e-8. Tighten them for noise-free
+      studies of the integration itself.
     - `max_steps`: step budget of one flight's integration; exceeding it fails the
       integration (reported, never hidden).
     - `blow_up`: the integration stops as failed once any state exceeds
@@ -45,8 +49,8 @@ class Integrator:
     """
 
     solver: diffrax.AbstractSolver = diffrax.Tsit5()
-    rtol: float = 1e-8
-    atol: float = 1e-8
+    rtol: float = 1e-6
+    atol: float = 1e-6
     max_steps: int = 4096
     blow_up: float = 100.0
 

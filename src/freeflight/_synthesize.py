@@ -24,6 +24,9 @@ from ._errors import DataError, ParameterError
 from ._interpolate import spline_coefficients
 from ._simulate import Integrator, simulate
 
+#: The integration of synthetic truth (see `synthesize`'s ``integrator``).
+EXACT = Integrator(rtol=1e-10, atol=1e-10)
+
 
 def synthesize(
     model,
@@ -64,7 +67,10 @@ def synthesize(
     - `per_flight`: values that differ per flight, ``{"sim2": {"alpha0": 3.0}}`` or a
       list of dicts (one per flight); coefficients, initial conditions, constants or
       uniform profiles.
-    - `integrator`: solver and tolerances (default `Integrator()`).
+    - `integrator`: solver and tolerances (default `EXACT`, rtol = atol = 1e-10:
+      synthetic truth is integrated a hundred times more finely than a fit's default
+      `Integrator()`, so the data carry no integration error a fit could mistake for
+      an effect).
 
     **Returns:** `Flights` with, per flight, the channels, one constant column per
     known constant and one column per profile, at the stations.
@@ -80,7 +86,7 @@ def synthesize(
     overrides = _per_flight(per_flight, names)
     sd = _noise(noise)
     rng = np.random.default_rng(seed)
-    integrator = integrator or Integrator()
+    integrator = integrator or EXACT
     out = []
     for name in names:
         given = {**dict(values), **overrides[name]}

@@ -31,11 +31,11 @@ from .._result import RANK_TOLERANCE
 from .kernel import Kernel, Members, _evaluate
 
 #: Below the termination tolerances (`kernel.RTOL`, `kernel.ATOL`) the integration's
-#: own noise (1e-8 relative) can hide the minimum: a flight whose Gauss-Newton
-#: correction would gain less than `FLOOR` of its sum of squares (under ~1e-4
-#: standard errors) and whose step no longer lowers the sum of squares by more than
-#: rounding has converged.
-FLOOR = 1e-8
+#: own noise (of the order of its `rtol`, relative) can hide the minimum: a flight
+#: whose Gauss-Newton correction would gain less than ``FLOOR * rtol`` of its sum of
+#: squares (default 1e-6: ~1e-3 standard errors at 24 stations) and whose step no
+#: longer lowers the sum of squares by more than rounding has converged.
+FLOOR = 1.0
 #: Status names, indexed by the kernel's status codes.
 STATUS = ("converged", "max-iterations", "diverged", "start-failed")
 _CONVERGED, _MAX_ITERATIONS, _DIVERGED, _START_FAILED = range(4)
@@ -159,7 +159,7 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, relea
         # the minimum, gain / loss ~ k^2 / (n - p).
         gain = s["loss"] - 0.5 * jnp.sum((s["r"] + jnp.einsum("bmp,bp->bm", s["jac"], gauss_newton)) ** 2, axis=1)
         done = ~starting & s["active"] & small(gauss_newton, s)
-        floor = gain <= FLOOR * s["loss"] + kernel.atol**2
+        floor = gain <= FLOOR * kernel.integrator.rtol * s["loss"] + kernel.atol**2
         delta = jnp.where((s["active"] & ~done)[:, None], damped if kernel.damped else gauss_newton, 0.0)
         point = jnp.where(starting, s["start"], s["start"] + s["scale"] * (s["u"] + delta))
         r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"])
@@ -203,8 +203,8 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     """`solve_members` compiled (and sharded over `devices`), results as NumPy.
 
     With shared steps the integrations of a block interact at the level of the
-    integrator's tolerance (1e-8 relative), far below the termination tolerance:
-    results equal single fits to a few millionths of a standard error.
+    integrator's tolerance (1e-6 relative by default), below the termination
+    tolerance: results equal single fits to a few thousandths of a standard error.
 
     The member count must be a multiple of the device count; each device fits an
     equal block. In a multi-process run (``jax.process_count() > 1``) `members`
