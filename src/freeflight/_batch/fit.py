@@ -23,7 +23,7 @@ from .kernel import Kernel
 from .plan import _check_flights, _guess_table, _members, _plan, _stacked
 from .result import BatchResult, _readonly, _statistics
 from .solver import _CONVERGED, _MAX_ITERATIONS, RELEASE, STATUS, run_members
-from .starts import _batched_starts, _single_start
+from .starts import _batched_starts, _ranked, _single_candidates
 
 #: Flights per chunk and device when `chunk_size` is not given. On a CPU the
 #: cost per fit is lowest near 64 (B3 at N = 2,000: 107, 138, 150-166, 126-140, 88
@@ -180,20 +180,26 @@ def fit_batch(
         modes.append("shared-steps" if shared else "per-flight")
         return {k: v[: len(rows)] for k, v in out.items()}, starts[: len(rows)]
 
+    def rank(members):  # the batch program itself, stopped after evaluating the start
+        return run_members(dataclasses.replace(kernel, shared_steps=current["shared"]), members, slots,
+                           max_iterations=0, devices=devices)
+
     def single_starts(rows, guesses=guess_table):
+        """The single fit's candidates per flight, ranked by the batch program (no
+        program of its own to compile for the ranking)."""
         cache: dict[int, np.ndarray] = {}
         for i in rows:
             if i not in cache:
-                cache[i] = _single_start(plan, flights[i], plan.fixed_values[i], guesses[i])
-        return np.stack([cache[i] for i in rows])
+                cache[i] = _single_candidates(plan, flights[i], plan.fixed_values[i], guesses[i])
+        per_row = [cache[i] for i in rows]
+        tables = [np.stack([c[min(k, len(c) - 1)] for c in per_row]) for k in range(max(map(len, per_row)))]
+        return _ranked(tables, lambda s: _members(plan, stacked, s, rows), rank)
 
     def batch_starts(rows):
         table = guess_table[rows]
         if np.all(np.isfinite(table)):
             return table
-        starts = _batched_starts(plan, flights, rows, table, lambda s: _members(plan, stacked, s, rows),
-                                 lambda members: run_members(dataclasses.replace(kernel, shared_steps=current["shared"]),
-                                                             members, slots, max_iterations=0, devices=devices))
+        starts = _batched_starts(plan, flights, rows, table, lambda s: _members(plan, stacked, s, rows), rank)
         if starts is None:
             return single_starts(rows)
         vectorised[rows] = True

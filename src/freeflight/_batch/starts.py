@@ -14,17 +14,35 @@ from .._start import a2_columns, carry_back, extrapolate_to_origin, pitch_cubic_
 from .plan import _Plan
 
 
-def _single_start(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
-    """The starting values `freeflight.fit` would use for this one flight."""
+def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
+    """The candidate starts ``(K, p)`` that `freeflight.fit` would choose among for
+    this one flight (`Problem.start_candidates`; ranked by the caller)."""
     fix = {b: float(v) for b, v in zip(plan.fixed_bases, fixed_row)}
     free = [b for b in plan.free_bases if b in plan.model.held]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UnitsWarning)
         problem = Problem.build(plan.model, [flight], fix=fix, free=free, integrator=plan.integrator)
     guess = {b: v for b, v in zip(plan.free_bases, guess_row) if np.isfinite(v)}
-    values = problem.starting_values(guess)
-    by_base = {problem.layout.base[n]: v for n, v in zip(problem.free, values)}
-    return np.array([by_base[b] for b in plan.free_bases])
+    order = [plan.free_bases.index(problem.layout.base[n]) for n in problem.free]
+    candidates = np.empty((0, len(plan.free_bases)))
+    for values in problem.start_candidates(guess):
+        row = np.empty(len(plan.free_bases))
+        row[order] = values
+        candidates = np.concatenate([candidates, row[None]])
+    return candidates
+
+
+def _ranked(tables: list, members_of, rank) -> np.ndarray:
+    """Per flight (row), the candidate table whose start simulates closest to its
+    data, evaluated by the batch program itself stopped after the start (`rank`)."""
+    if len(tables) == 1:
+        return tables[0]
+    ssr = []
+    for table in tables:
+        out = rank(members_of(table))
+        ssr.append(np.where(out["start_ok"], np.sum(out["residuals"] ** 2, axis=1), np.inf))
+    best = np.argmin(np.stack(ssr), axis=0)
+    return np.stack(tables)[best, np.arange(len(tables[0]))]
 
 
 def _pitch_cubic_candidates(plan: _Plan, x, alpha, fixed: dict) -> list[dict]:
@@ -105,11 +123,4 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray, members_of, r
             fallback = defaults.get(base, np.full(len(rows), model.held.get(base, 0.0)))
             table[:, j] = np.where(np.isfinite(table[:, j]), table[:, j], fallback)
         tables.append(table)
-    if len(tables) == 1:
-        return tables[0]
-    ssr = []
-    for table in tables:  # the batch program itself, stopped after the start
-        out = rank(members_of(table))
-        ssr.append(np.where(out["start_ok"], np.sum(out["residuals"] ** 2, axis=1), np.inf))
-    best = np.argmin(np.stack(ssr), axis=0)
-    return np.stack(tables)[best, np.arange(len(rows))]
+    return _ranked(tables, members_of, rank)
