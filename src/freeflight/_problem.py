@@ -99,7 +99,10 @@ def scaled_residuals(model, integrator, u, arrays: Arrays):
     apply the linearisation several times per step (Levenberg-Marquardt) then replay
     a matrix product, not the integration.
     """
-    return _residuals_at(model, integrator, u, arrays)
+    # The residuals of the Jacobian's evaluation (solvers only ever linearise this
+    # function), traced in the context the solve traces that one in: one trace.
+    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
+        return _jacobian_at(model, integrator, u, arrays)[1]
 
 
 @scaled_residuals.defjvp
