@@ -14,7 +14,7 @@ The floor: the floating-point work of the forward-mode integrations of one fit,
 
     evaluations x steps x stages x (RHS + p tangent JVPs + RK update) flops,
 
-with the steps of one flight's Tsit5 integration (rtol = atol = 1e-8) measured and
+with the steps of one flight's Tsit5 integration (the default rtol = atol) measured and
 the evaluations per fit taken from the run (iterations + the start + the ranking
 of the two Eq. A2 candidates). In time,
 the floor is those flops at the machine's float64 matrix-product rate (measured in
@@ -52,9 +52,14 @@ def flops_per_evaluation(steps: int, states: int = 2, unknowns: int = 6) -> int:
 
 
 def one_flight_steps() -> int:
-    """Tsit5 steps (accepted + rejected) of one B3-like flight at rtol = atol = 1e-8."""
+    """Tsit5 steps (accepted + rejected) of one B3-like flight at the default
+    integrator tolerance (`freeflight.Integrator()`, which `fit_batch` uses)."""
     import diffrax
     import jax.numpy as jnp
+
+    import freeflight as ff
+
+    tolerance = ff.Integrator()
 
     g = C.GEMINI
 
@@ -64,7 +69,7 @@ def one_flight_steps() -> int:
 
     solution = diffrax.diffeqsolve(diffrax.ODETerm(rhs), diffrax.Tsit5(), 0.0, 200.0, None, jnp.array([10.0, 0.1]),
                                    saveat=diffrax.SaveAt(ts=jnp.linspace(5.0, 200.0, 24)),
-                                   stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8))
+                                   stepsize_controller=diffrax.PIDController(rtol=tolerance.rtol, atol=tolerance.atol))
     return int(solution.stats["num_steps"])
 
 

@@ -4,9 +4,10 @@ Eq. 2 at the Gemini coefficients from run575's initial state, at 201 stations ov
 200 ft. The reference: the paper's sensitivity equations (Eq. 5/6) derived by hand
 and integrated with SciPy's DOP853 at 1e-12 (`tests/reference_equations.py`).
 Compared: freeflight's forward-mode Jacobian (`freeflight.jacobian`) at the default
-integrator tolerance (1e-8) and at 1e-12, and finite differences of `simulate` at
-the default tolerance, one-sided (the paper's era) with relative steps 1e-3, 1e-6,
-1e-8 and central (`freeflight._sensitivity.finite_difference`) with 1e-3 and 1e-6.
+integrator tolerance (1e-6), at 1e-8 and at 1e-12, and finite differences of
+`simulate` at 1e-8 (where they can work), one-sided (the paper's era) with relative
+steps 1e-3, 1e-6, 1e-8 and central (`freeflight._sensitivity.finite_difference`) with
+1e-3 and 1e-6.
 
 Error of a column: ``max_x |J - J_ref| / max_x |J_ref|``. Writes a table, JSON and
 results/b5_jacobian_accuracy.png (error along the trajectory, one panel per unknown).
@@ -47,16 +48,16 @@ def main(argv=None):
     values = {**C.GEMINI, **C.B1_IC}
     _, reference = C.ref.pitch_cubic(C.GEMINI, C.B1_IC, x)  # (S, 6), hand-derived Eq. 5/6
     reference = {name: reference[:, j] for j, name in enumerate(UNKNOWNS)}
-    default, tight = ff.Integrator(), ff.Integrator(rtol=1e-12, atol=1e-12)
-    methods = {
-        "forward mode (rtol 1e-8)": ff.jacobian(model, values, x, integrator=default)[1]["alpha"],
-        "forward mode (rtol 1e-12)": ff.jacobian(model, values, x, integrator=tight)[1]["alpha"],
-    }
+    default, fine = ff.Integrator(), ff.Integrator(rtol=1e-8, atol=1e-8)
+    methods = {}
+    for tol in (default.rtol, 1e-8, 1e-12):
+        integrator = ff.Integrator(rtol=tol, atol=tol)
+        methods[f"forward mode (rtol {tol:g})"] = ff.jacobian(model, values, x, integrator=integrator)[1]["alpha"]
     for step in (1e-3, 1e-6, 1e-8):
-        methods[f"one-sided FD h={step:g}"] = one_sided(model, values, x, step, default)
+        methods[f"one-sided FD h={step:g}"] = one_sided(model, values, x, step, fine)
     for step in (1e-3, 1e-6):
         methods[f"central FD h={step:g}"] = finite_difference(model, values, x, relative_step=step,
-                                                             integrator=default)["alpha"]
+                                                             integrator=fine)["alpha"]
     rows, errors = [], {}
     for method, columns in methods.items():
         row = {"method": method}
@@ -81,7 +82,8 @@ def plot(x, errors, reference):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(12, 7), sharex=True, layout="constrained")
-    styles = {"forward mode (rtol 1e-8)": ("C0", "-", 2.0), "forward mode (rtol 1e-12)": ("C0", ":", 2.0),
+    styles = {"forward mode (rtol 1e-06)": ("C6", "-", 2.0), "forward mode (rtol 1e-08)": ("C0", "-", 2.0),
+              "forward mode (rtol 1e-12)": ("C0", ":", 2.0),
               "one-sided FD h=0.001": ("C1", "-", 1.0), "one-sided FD h=1e-06": ("C2", "-", 1.0),
               "one-sided FD h=1e-08": ("C3", "-", 1.0), "central FD h=0.001": ("C4", "--", 1.0),
               "central FD h=1e-06": ("C5", "--", 1.0)}

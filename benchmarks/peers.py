@@ -22,7 +22,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 COEFFICIENTS = ("C1", "C2", "C3", "C4")
-RTOL = ATOL = 1e-8  # freeflight's default integrator tolerances
+#: SciPy's integration tolerance: 1e-8, where its finite-difference Jacobians work
+#: (freeflight integrates at its default 1e-6; both are scored against the exact
+#: minimum of a 1e-12 integration).
+RTOL = ATOL = 1e-8
 
 
 #: Right-hand-side evaluations after which a trial integration counts as failed
