@@ -163,17 +163,28 @@ def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integrati
     assert ranked.values == chosen.values
 
 
-def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_rounding():
-    """At the minimum the next correction changes the sum of squares by rounding only;
-    `_fit.TrustRegion` accepts it as negligible and the fit ends (optimistix's own
-    ratio test rejected 14 such steps in a row here, each an integration)."""
+@pytest.mark.parametrize("flights", [
+    pytest.param(lambda: gemini_flights(seed=0), id="four-gemini-flights"),
+    pytest.param(lambda: ff.Flights([gemini_flights(seed=1, noise=0.1, first=0.0)[0]]), id="one-flight-0.1-deg"),
+])
+def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_noise(flights):
+    """At the minimum the next correction's outcome is rounding or integration noise:
+    `_fit.TrustRegion` accepts a negligible one and `_fit.NOISE_FLOOR` ends the fit
+    once a correction would gain less than the noise (optimistix's own tests rejected
+    14-15 such steps in a row on these flights, each an integration)."""
     from freeflight import _fit
 
-    problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights())
     candidates = problem.start_candidates()
-    solver = _fit.recording(_fit.make_solver("levenberg-marquardt", record=True), 100)
+    solver = _fit.recording(_fit.floored(_fit.make_solver("levenberg-marquardt", record=True), problem.integrator), 100)
     *outputs, log = _fit.run_solver(_fit.Objective(problem.model, problem.integrator), solver,
                                     problem.arrays(candidates, np.ones(candidates.shape[1])), 100)
     steps, accepted = int(log["count"]), np.asarray(log["accepted"])[: int(log["count"])]
     assert int(outputs[2]) == 0  # converged
-    assert steps - (accepted[-1] + 1) <= 2, accepted  # at most two rejected trial points in all
+    assert steps - (accepted[-1] + 1) <= 3, accepted  # at most three rejected trial points in all
+    # ... and at the minimum: the Gauss-Newton correction left is below 1e-2 standard errors.
+    jacobian, residuals = np.asarray(outputs[6]), np.asarray(outputs[5])
+    correction = np.linalg.lstsq(jacobian, -residuals, rcond=None)[0]
+    sigma2 = np.sum(residuals**2) / (residuals.size - jacobian.shape[1])
+    stderr = np.sqrt(np.diag(np.linalg.inv(jacobian.T @ jacobian)) * sigma2)
+    assert np.all(np.abs(correction) <= 1e-2 * stderr)

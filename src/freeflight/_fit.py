@@ -100,6 +100,51 @@ def recording(solver, steps: int) -> _Recording:
     return _Recording(solver, steps, solver.rtol, solver.atol, solver.norm)
 
 
+#: The corrections end once the full Gauss-Newton correction from the current point
+#: would lower the sum of squares by less than ``NOISE_FLOOR * rtol`` of it (`rtol`:
+#: the integrator's): below the integration's own noise in the sum of squares
+#: (measured ~3e-8 relative at rtol 1e-6 on the B1 and Gemini flights), where a trial
+#: step's outcome is noise. Such a correction is worth under
+#: ``sqrt(NOISE_FLOOR * rtol * (n - p))`` standard errors (~1e-3 at rtol 1e-6). Without
+#: it, the fit of one B1 flight spent 15 of its 29 steps rejecting noise at the minimum.
+NOISE_FLOOR = 0.1
+
+
+class _Floored(optx.AbstractLeastSquaresSolver):
+    """`inner`, also terminating (converged) once the Gauss-Newton correction from the
+    last accepted point would gain less than `floor` of its sum of squares."""
+
+    inner: optx.AbstractLeastSquaresSolver
+    floor: float
+    rtol: float
+    atol: float
+    norm: Callable
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+
+    def step(self, fn, y, args, options, state, tags):
+        return self.inner.step(fn, y, args, options, state, tags)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = self.inner.terminate(fn, y, args, options, state, tags)
+        residual = state.f_info.residual
+        # Reduced QR: Q spans at least the Jacobian's range, so a rank-deficient
+        # Jacobian can only overstate the gain (never stops early).
+        q = jnp.linalg.qr(state.f_info.jac.as_matrix())[0]
+        gain, loss = jnp.sum((q.T @ residual) ** 2), jnp.sum(residual**2)
+        floored = ~state.first_step & jnp.isfinite(loss) & (gain <= self.floor * loss)
+        return done | floored, optx.RESULTS.where(done, result, optx.RESULTS.successful)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state, tags, result)
+
+
+def floored(solver, integrator: Integrator) -> _Floored:
+    """`solver` (an optimistix Gauss-Newton solver) ending at the integration's noise."""
+    return _Floored(solver, NOISE_FLOOR * integrator.rtol, solver.rtol, solver.atol, solver.norm)
+
+
 class DampedGaussNewton(optx.AbstractGaussNewton):
     """Gauss-Newton corrections with a backtracking (Armijo) line search.
 
@@ -321,7 +366,10 @@ def solve(
     attempts = ["levenberg-marquardt", "damped-gauss-newton"] if solver == "auto" else [solver]
     notes = []
     for attempt in attempts:
-        chosen = recording(make_solver(attempt, record=True), max_iterations) if isinstance(attempt, str) else attempt
+        if isinstance(attempt, str):
+            chosen = recording(floored(make_solver(attempt, record=True), problem.integrator), max_iterations)
+        else:
+            chosen = attempt
         label = attempt if isinstance(attempt, str) else type(attempt).__name__
         *outputs, log = run_solver(objective, chosen, arrays, max_iterations)
         theta, scale, code, steps, start_ok, residuals, jacobian, start = (np.asarray(o) for o in outputs)

@@ -271,7 +271,7 @@ def _eq_a2(model, flights, fixed):
     return start
 
 
-def oscillation_estimate(flights, channel, *, frequencies=1500, dampings=41):
+def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
     """Damped oscillations fitted by search, common to all flights and per flight.
 
     Each flight's channel is fitted by ``exp(-sigma x) (a cos(omega x) + b sin(omega x))``
@@ -280,6 +280,10 @@ def oscillation_estimate(flights, channel, *, frequencies=1500, dampings=41):
     (omega, sigma, {flight: (a, b)}), "flights": {flight: (omega, sigma, a, b)}}`` at
     the grid points of least squared error (refined once), or None when there is
     too little data.
+
+    400 frequencies put ~35 grid points within the frequency change that slips one
+    cycle over the span; the refinement resolves a 20th of a grid step. Measured on
+    the Gemini flights: the same frequencies as 1,500 to 2e-4 relative, 10x faster.
     """
     data = [(f.name, *_measured(f, channel)) for f in flights]
     data = [d for d in data if len(d[1]) >= 4]
