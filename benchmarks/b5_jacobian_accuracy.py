@@ -101,7 +101,8 @@ def plot(x, errors, reference):
         ax.set_ylabel("|J - J_hand| / max |J_hand|")
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
-    fig.suptitle("Eq. 2 sensitivities: forward mode and finite differences against the hand-derived Eq. 5/6")
+    fig.suptitle("Eq. 2 sensitivities against the hand-derived Eq. 5/6: forward mode at three tolerances, "
+                 "finite differences of integrations at rtol 1e-8")
     C.RESULTS.mkdir(exist_ok=True)
     path = C.RESULTS / "b5_jacobian_accuracy.png"
     fig.savefig(path, dpi=110)
