@@ -114,8 +114,10 @@ def default_start(model, flights, fixed):
     return start
 
 
-#: Fixed RK4 steps carrying a state from the first station back to x = 0.
-CARRY_BACK_STEPS = 64
+#: Fixed RK4 steps carrying a state from the first station back to x = 0. Measured
+#: (Gemini coefficients, 10-20 deg, from 5-12 ft): 3e-5 deg from a 1,024-step
+#: integration at 16 steps (1e-7 at 64), far finer than a starting value needs.
+CARRY_BACK_STEPS = 16
 
 
 def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARRY_BACK_STEPS) -> dict:
@@ -132,9 +134,9 @@ def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARR
     whose integration overflows keeps its state at `x_from`.
 
     Classical RK4 with eager (uncompiled) calls of the vector field: the first
-    station is close to x = 0 (a fraction of a period), where 64 steps are
-    accurate to ~1e-10. About 1 ms for one flight and 2 ms for 128 (`pitch-cubic`),
-    with nothing to compile for a starting value.
+    station is close to x = 0 (a fraction of a period), where `CARRY_BACK_STEPS`
+    steps are accurate to ~3e-5 deg. Under 1 ms for one flight or 128 together
+    (`pitch-cubic`), with nothing to compile for a starting value.
     """
     x_from = np.asarray(x_from, dtype=float)
     if not np.any(x_from):
