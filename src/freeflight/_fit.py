@@ -34,7 +34,7 @@ import numpy as np
 import optimistix as optx
 
 from ._errors import FitError, StartWarning
-from ._problem import Problem, _jacobian_at, scaled_residuals
+from ._problem import Problem, jacobian_in_solve, scaled_residuals
 from ._result import FitResult, IterationRecord, make_result
 from ._simulate import Integrator
 
@@ -239,14 +239,11 @@ def run_solver(objective, solver, arrays, max_steps):
     zeros = jnp.zeros(candidates.shape[1])
     ones = jnp.ones(candidates.shape[1])
 
-    def at(start):
-        return _jacobian_at(model, integrator, zeros, eqx.tree_at(lambda a: (a.start, a.scale), arrays, (start, ones)))
+    def at(start):  # one trace with the solver loop's linearisations (`jacobian_in_solve`)
+        return jacobian_in_solve(model, integrator, zeros, eqx.tree_at(lambda a: (a.start, a.scale), arrays,
+                                                                       (start, ones)))
 
-    # Traced under the empty abstract mesh that optimistix's closure-converted
-    # objective is evaluated under, so that the solver loop's linearisations reuse
-    # this trace of the forward-mode integration (otherwise traced twice, ~1 s each).
-    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
-        jacobians, residuals = jax.lax.map(lambda start: at(start), candidates)
+    jacobians, residuals = jax.lax.map(at, candidates)
     ssr = jnp.sum(residuals**2, axis=1)
     best = jnp.argmin(jnp.where(jnp.isfinite(ssr), ssr, jnp.inf))
     start, start_ok = candidates[best], jnp.isfinite(ssr[best])

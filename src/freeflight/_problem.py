@@ -31,7 +31,7 @@ from ._start import default_start
 class Arrays(eqx.Module):
     """Everything the compiled residual function reads, as arrays."""
 
-    start: jax.Array  # (p,) theta where u = 0
+    start: jax.Array  # (p,) theta where u = 0; `run_solver` also takes (K, p) candidates
     scale: jax.Array  # (p,) theta = start + scale * u
     fixed: jax.Array  # (q,) values of the fixed parameters
     coefficient_slots: jax.Array  # (F, n_coef) int
@@ -51,11 +51,6 @@ def residual_vector(model, integrator, theta, arrays: Arrays):
     not measured; ``inf`` for a flight whose integration failed)."""
     observed = _observed(model, integrator, theta, arrays)
     return jnp.where(arrays.data.mask > 0, arrays.data.measured - observed, 0.0).ravel()
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _residuals_at(model, integrator, u, arrays: Arrays):
-    return residual_vector(model, integrator, arrays.start + arrays.scale * u, arrays)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -91,6 +86,15 @@ def _jacobian_at(model, integrator, u, arrays: Arrays):
     return jacobian * arrays.scale, residuals
 
 
+def jacobian_in_solve(model, integrator, u, arrays: Arrays):
+    """`_jacobian_at`, traced under the empty abstract mesh that optimistix evaluates
+    its closure-converted objective under: every call inside one compiled solve (the
+    start's, the objective's primal and its JVP) then reuses one trace of the
+    forward-mode integration (a call outside that context is traced again, ~1 s)."""
+    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
+        return _jacobian_at(model, integrator, u, arrays)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def scaled_residuals(model, integrator, u, arrays: Arrays):
     """Residuals as a function of the scaled unknowns ``u`` (theta = start + scale u).
@@ -99,17 +103,16 @@ def scaled_residuals(model, integrator, u, arrays: Arrays):
     apply the linearisation several times per step (Levenberg-Marquardt) then replay
     a matrix product, not the integration.
     """
-    # The residuals of the Jacobian's evaluation (solvers only ever linearise this
-    # function), traced in the context the solve traces that one in: one trace.
-    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
-        return _jacobian_at(model, integrator, u, arrays)[1]
+    # The residuals of the Jacobian's evaluation: solvers only ever linearise this
+    # function, and its primal then costs no trace of its own.
+    return jacobian_in_solve(model, integrator, u, arrays)[1]
 
 
 @scaled_residuals.defjvp
 def _scaled_residuals_jvp(model, integrator, primals, tangents):
     u, arrays = primals
     du, _ = tangents
-    jacobian, residuals = _jacobian_at(model, integrator, u, arrays)
+    jacobian, residuals = jacobian_in_solve(model, integrator, u, arrays)
     return residuals, jacobian @ du
 
 

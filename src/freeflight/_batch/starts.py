@@ -23,12 +23,9 @@ def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
         warnings.simplefilter("ignore", UnitsWarning)
         problem = Problem.build(plan.model, [flight], fix=fix, free=free, integrator=plan.integrator)
     guess = {b: v for b, v in zip(plan.free_bases, guess_row) if np.isfinite(v)}
-    order = [plan.free_bases.index(problem.layout.base[n]) for n in problem.free]
-    candidates = np.empty((0, len(plan.free_bases)))
-    for values in problem.start_candidates(guess):
-        row = np.empty(len(plan.free_bases))
-        row[order] = values
-        candidates = np.concatenate([candidates, row[None]])
+    values = problem.start_candidates(guess)  # columns in the problem's order of its free names
+    candidates = np.empty((len(values), len(plan.free_bases)))
+    candidates[:, [plan.free_bases.index(problem.layout.base[n]) for n in problem.free]] = values
     return candidates
 
 
