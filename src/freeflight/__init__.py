@@ -31,6 +31,7 @@ from ._errors import (  # noqa: E402
 )
 from ._fit import fit as fit, solve as solve  # noqa: E402
 from ._batch import BatchResult as BatchResult, enable_compilation_cache as enable_compilation_cache, fit_batch as fit_batch  # noqa: E402
+from ._batch import use_cpu_cores as use_cpu_cores  # noqa: E402
 from ._model import Model as Model  # noqa: E402
 from ._parameters import Layout as Layout  # noqa: E402
 from ._problem import Problem as Problem  # noqa: E402
@@ -39,6 +40,7 @@ from ._sensitivity import jacobian as jacobian  # noqa: E402
 from ._coefficients import CoefficientTable as CoefficientTable, Reference as Reference, coefficients as coefficients  # noqa: E402,E501
 from ._synthesize import describe_models as describe_models, synthesize as synthesize  # noqa: E402
 from ._simulate import Integrator as Integrator, simulate as simulate  # noqa: E402
+from ._tsit5 import UnrolledTsit5 as UnrolledTsit5  # noqa: E402
 from ._report import write_report as write_report  # noqa: E402
 from ._diagnose import Check as Check, Diagnosis as Diagnosis, Extension as Extension, Finding as Finding, diagnose as diagnose  # noqa: E402,E501
 from . import extensions as extensions  # noqa: E402
