@@ -130,29 +130,53 @@ def test_progress_is_reported_per_chunk():
     assert len(result) == 7
 
 
-def test_sharding_over_two_host_devices_gives_the_same_answers(batch, tmp_path):
-    """A fresh process with two CPU devices (the flag must precede importing jax)."""
+#: Two devices x 64 flights: blocks as large as the default chunk, where batched
+#: LAPACK calls on two devices at once once deadlocked (`solver._steps`).
+SHARDED = pitch_flights(count=128, seed=5)
+
+
+def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
+    """A fresh process with two CPU devices (`use_cpu_cores`, before JAX starts),
+    each fitting a full block of 64 flights side by side, gives what one device
+    gives for the same blocks. (In other company a flight's results differ at the
+    integration's noise, `AGREE`; a start near the edge of its basin may even
+    converge in one company and not in another.)"""
     data = tmp_path / "flights.csv"
-    ff.write_flights(ff.Flights(BATCH), data)
+    ff.write_flights(ff.Flights(SHARDED), data)
     script = textwrap.dedent(f"""
         import json, warnings
-        import jax, freeflight as ff
+        import freeflight as ff
+        assert ff.use_cpu_cores(2) == 2
+        import jax
         warnings.simplefilter("ignore")
         assert len(jax.devices()) == 2, jax.devices()
-        result = ff.fit_batch("pitch-cubic", ff.read_flights({str(data)!r}), rescue=False)
+        result = ff.fit_batch("pitch-cubic", ff.read_flights({str(data)!r}), chunk_size=64, rescue=False)
         print(json.dumps({{"values": result.best.tolist(), "status": list(result.status),
                           "devices": result.info["devices"]}}))
     """)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
-    assert out["status"] == list(batch.status)
-    ok = batch.converged
-    # Shared step sequences differ with the company (4 flights per device, not 8):
-    # equal to within the integration's noise (`AGREE`), as single fits are.
-    assert np.all(np.abs(np.array(out["values"])[ok] - batch.values[ok]) <= AGREE * batch.stderr[ok])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # One device, chunks of 64: the same blocks of flights in the same company.
+        one = ff.fit_batch("pitch-cubic", SHARDED, chunk_size=64, rescue=False)
+    assert out["status"] == list(one.status)
+    assert one.converged.mean() > 0.95
+    np.testing.assert_allclose(np.array(out["values"]), one.best, rtol=1e-9, atol=0)  # rounding
+
+
+def test_use_cpu_cores_after_jax_started_names_the_problem():
+    import jax
+
+    jax.devices()  # started here with one CPU device (or more, from XLA_FLAGS)
+    started = len(jax.devices("cpu"))
+    assert ff.use_cpu_cores(started) == started  # what is already so is fine
+    with pytest.raises(ff.FreeflightError, match="too late: JAX already runs with"):
+        ff.use_cpu_cores(started + 1)
 
 
 def test_vectorised_start_equals_the_single_fit_heuristic():

@@ -15,10 +15,12 @@ measurements behind these choices). The modules, along the path of the data:
 - `solver`: the batched Levenberg-Marquardt loop and its dispatch over devices;
 - `result`: `BatchResult`, `BatchFlight`;
 - `fit`: `fit_batch`, which runs chunks through the solver and gathers results;
-- `cache`: `enable_compilation_cache`.
+- `cache`: `enable_compilation_cache`;
+- `cores`: `use_cpu_cores` (every core a device).
 """
 
 from .cache import enable_compilation_cache as enable_compilation_cache
+from .cores import use_cpu_cores as use_cpu_cores
 from .fit import DEFAULT_CHUNK as DEFAULT_CHUNK, DEFAULT_CHUNK_ACCELERATOR as DEFAULT_CHUNK_ACCELERATOR
 from .fit import fit_batch as fit_batch
 from .kernel import Kernel as Kernel, Members as Members

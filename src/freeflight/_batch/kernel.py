@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import diffrax
 import equinox as eqx
@@ -67,12 +68,56 @@ class Members(eqx.Module):
     data: FlightArrays
 
 
+class _Frozen(diffrax.AbstractAdaptiveSolver):
+    """A solver whose step fails a flight (its row of the stacked state) that is past
+    its blow-up limit or non-finite at the end of the step: the row becomes ``inf``
+    with zero error, so that it never sets the shared step size again.
+
+    Checked once per step, on the step's result (checking each stage's
+    derivatives, as first built, cost half of a 64-flight evaluation's time).
+    """
+
+    solver: diffrax.AbstractSolver
+    alive: Callable = eqx.field(static=True)  # (n, n_states) -> (n,) bool
+
+    def __init__(self, solver, alive):
+        if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
+            # What diffeqsolve does for forward mode, which it cannot see through us.
+            solver = eqx.tree_at(lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None)
+        self.solver, self.alive = solver, alive
+
+    @property
+    def term_structure(self):
+        return self.solver.term_structure
+
+    @property
+    def interpolation_cls(self):
+        return self.solver.interpolation_cls
+
+    def order(self, terms):
+        return self.solver.order(terms)
+
+    def error_order(self, terms):
+        return self.solver.error_order(terms)
+
+    def init(self, terms, t0, t1, y0, args):
+        return self.solver.init(terms, t0, t1, y0, args)
+
+    def func(self, terms, t0, y0, args):
+        return self.solver.func(terms, t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        y1, error, dense, solver_state, result = self.solver.step(terms, t0, t1, y0, args, solver_state, made_jump)
+        ok = self.alive(y1)[:, None]
+        return jnp.where(ok, y1, jnp.inf), jnp.where(ok, error, 0.0), dense, solver_state, result
+
+
 def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines):
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
     integrated at least as accurately as alone; a flight that blows up (non-finite,
-    or past the single fit's `blow_up_limit`) is frozen and fails alone. Returns
+    or past the single fit's `blow_up_limit`) fails alone (`_Frozen`). Returns
     ``(observed (n, S, C), ok)``: observed ``inf`` for a failed flight, `ok` False
     when the integration as a whole failed (step budget).
     """
@@ -80,8 +125,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
         return flight_functions(model, c, k, kn, sp)[0](s, y)
 
     # The single fit's blow-up rule (`blow_up_limit`), per flight: a flight past it
-    # is frozen where it is (and fails below) instead of dragging every flight's
-    # steps to nothing.
+    # fails alone instead of dragging every flight's steps to nothing.
     bounded, limits = blow_up_limit(model, integrator, initial)
 
     def alive(ys):  # (n, ..., n_states) -> (n,)
@@ -89,9 +133,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
         return jnp.all(jnp.isfinite(ys).reshape(ys.shape[0], -1), axis=1) & (jnp.max(size, axis=1) < limits)
 
     def rhs(s, ys, args):
-        derivatives = jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
-        keep = alive(ys) & jnp.all(jnp.isfinite(derivatives), axis=1)
-        return jnp.where(keep[:, None], derivatives, 0.0)
+        return jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
 
     def worst_flight(error):  # error: (n, n_states), already scaled by atol + rtol |y|
         error = jnp.where(jnp.isfinite(error), error, 0.0)
@@ -99,7 +141,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
 
     solution = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
-        integrator.solver,
+        _Frozen(integrator.solver, alive),
         t0=0.0,
         t1=x[-1],
         dt0=None,

@@ -9,16 +9,17 @@ single fit's criterion.
 
 Several devices (``jax.devices()``): each chunk is split along the flight axis into
 one equal block per device, and every device solves its block alone (no
-communication). In one process the blocks are dispatched asynchronously, one call
-per device; across processes (``jax.distributed.initialize()``) they form one
-``jax.shard_map`` program over the global ``Mesh(devices, ("flights",))`` with
-``PartitionSpec("flights")``, each process passing its own flights and getting
-their results; see docs/scaling.md.
+communication). In one process each block is one call, made from a thread per
+device so that the calls run side by side; across processes
+(``jax.distributed.initialize()``) they form one ``jax.shard_map`` program over the
+global ``Mesh(devices, ("flights",))`` with ``PartitionSpec("flights")``, each
+process passing its own flights and getting their results; see docs/scaling.md.
 """
 
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -48,8 +49,14 @@ def _column_scale(jacobian):
 
 
 def _steps(jacobian, r, lam):
-    """Damped (``lam``) and Gauss-Newton corrections from the SVD of ``J`` (B, m, p)."""
-    u, s, vt = jnp.linalg.svd(jacobian, full_matrices=False)
+    """Damped (``lam``) and Gauss-Newton corrections from the SVD of ``J`` (B, m, p).
+
+    One SVD per member (`lax.map`), not one batched call: jaxlib's batched LAPACK
+    kernels split a batch over XLA's CPU thread pool and block pool threads while
+    they wait, so two devices doing so at once (one call per device, side by side)
+    deadlocked (jax 0.10.2; 64 members per device on 2 cores). Measured: 0.57 ms
+    instead of 0.51 ms for 64 members of 24 x 6."""
+    u, s, vt = jax.lax.map(functools.partial(jnp.linalg.svd, full_matrices=False), jacobian)
     projected = jnp.einsum("bmk,bm->bk", u, r)
     usable = s > RANK_TOLERANCE * s[:, :1]
     inverse = jnp.where(usable, 1.0 / jnp.where(usable, s, 1.0), 0.0)
@@ -221,17 +228,31 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
             members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, np.asarray(a)), members)
             out = function(arguments[0], members, slots, *arguments[1:])
             return {k: _local(v) for k, v in out.items()}
-        # One process: every device gets its block of members as its own call; the
-        # calls are dispatched asynchronously and run side by side. (One shard_map
-        # program over several CPU host devices deadlocked here from ~64 flights per
-        # device: jax 0.10.2, XLA CPU.)
+        # One process: every device gets its block of members as its own call, made
+        # from a thread of its own. XLA's CPU client runs a call on the thread that
+        # makes it (two calls from one thread ran one after the other: no gain from
+        # two devices), and releases Python's lock meanwhile, so the threads' calls
+        # run side by side. (One shard_map program over several CPU host devices
+        # deadlocked here from ~64 flights per device: jax 0.10.2, XLA CPU.)
         size = members.start.shape[0] // len(devices)
-        parts = []
+
+        placed = []
         for i, device in enumerate(devices):
             part = jax.tree.map(lambda a: jax.device_put(a[i * size:(i + 1) * size], device), members)
-            placed = jax.device_put((arguments, slots), device)
-            parts.append(function(placed[0][0], part, placed[1], *placed[0][1:]))
-        return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+            placed.append((part, jax.device_put((arguments, slots), device)))
+        jax.block_until_ready(placed)
+
+        def block(i):
+            part, (arguments, slots) = placed[i]
+            out = function(arguments[0], part, slots, *arguments[1:])
+            return {k: np.asarray(v) for k, v in out.items()}
+
+        if len(devices) == 1:
+            parts = [block(0)]
+        else:
+            with ThreadPoolExecutor(len(devices)) as pool:
+                parts = list(pool.map(block, range(len(devices))))
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     return call(members, max_iterations, release)
 
