@@ -193,6 +193,24 @@ def test_vectorised_start_equals_the_single_fit_heuristic():
                 assert values[i] == pytest.approx(single[name], rel=1e-7, abs=1e-10), (base, i)
 
 
+def test_each_flight_starts_from_its_better_candidate(batch):
+    """The compiled solve ranks each flight's Eq. A2 candidates by their sum of
+    squares, as `Problem.starting_values` does (without its frequency search)."""
+    model = ff.models.get("pitch-cubic")
+    plan = _batch._plan(model, len(GOOD), None, (), None)
+    alpha = np.stack([f.columns["alpha"] for f in GOOD])
+    candidates = _batch._pitch_cubic_candidates(plan, STATIONS, alpha, {})
+    chosen = []
+    for i, flight in enumerate(GOOD):
+        problem = ff.Problem.build(model, [flight])
+        rows = [np.array([c[problem.layout.base[n]][i] if problem.layout.base[n] in c else 0.0 for n in problem.free])
+                for c in candidates]  # the linear candidate leaves C2 = C4 = 0
+        ssr = [problem._ssr(row) for row in rows]
+        np.testing.assert_allclose(batch.start[i], rows[int(np.argmin(ssr))], rtol=1e-12)
+        chosen.append(int(np.argmin(ssr)))
+    assert len(set(chosen)) == 2, "the flights should exercise both candidates"
+
+
 def test_result_tables(batch):
     frame = batch.to_dataframe()
     assert list(frame.index) == [f.name for f in BATCH]

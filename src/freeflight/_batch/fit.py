@@ -23,7 +23,7 @@ from .kernel import Kernel
 from .plan import _check_flights, _guess_table, _members, _plan, _stacked
 from .result import BatchResult, _readonly, _statistics
 from .solver import _CONVERGED, _MAX_ITERATIONS, RELEASE, STATUS, run_members
-from .starts import _batched_starts, _ranked, _single_candidates
+from .starts import _batched_starts, _single_candidates
 
 #: Flights per chunk and device when `chunk_size` is not given. On a CPU the
 #: cost per fit is lowest near 64 (B3 at N = 2,000: 107, 138, 150-166, 126-140, 88
@@ -154,7 +154,6 @@ def fit_batch(
 
     kernel = Kernel(model, plan.integrator, damped=solver != "gauss-newton")
     outputs: dict[str, np.ndarray] = {}
-    start = np.full((n, len(plan.free_bases)), np.nan)
     vectorised = np.zeros(n, bool)
     modes, done = [], 0
     if progress is not None:
@@ -169,47 +168,41 @@ def fit_batch(
     sharing = [shared_of(pad(rows, size)) for rows, size in pieces]
     if jax.process_count() > 1:  # one program everywhere: share steps only where every process can
         sharing = _agree_on_sharing(sharing)
-    current = {"shared": False}
 
     def run(rows, size, starts_of, shared, budget=max_iterations, release=0.0):
+        """Fit flights `rows` (padded to `size` members) from the candidate starts
+        ``starts_of(padded)`` (``(size, p)`` or ``(size, K, p)``, ranked in the solve)."""
         padded = pad(rows, size)
-        current["shared"] = shared
-        starts = starts_of(padded)
-        out = run_members(dataclasses.replace(kernel, shared_steps=shared), _members(plan, stacked, starts, padded),
-                          slots, max_iterations=budget, devices=devices, release=release)
+        out = run_members(dataclasses.replace(kernel, shared_steps=shared),
+                          _members(plan, stacked, starts_of(padded), padded), slots, max_iterations=budget,
+                          devices=devices, release=release)
         modes.append("shared-steps" if shared else "per-flight")
-        return {k: v[: len(rows)] for k, v in out.items()}, starts[: len(rows)]
-
-    def rank(members):  # the batch program itself, stopped after evaluating the start
-        return run_members(dataclasses.replace(kernel, shared_steps=current["shared"]), members, slots,
-                           max_iterations=0, devices=devices)
+        return {k: v[: len(rows)] for k, v in out.items()}
 
     def single_starts(rows, guesses=guess_table):
-        """The single fit's candidates per flight, ranked by the batch program (no
-        program of its own to compile for the ranking)."""
+        """The single fit's candidates per flight, ``(len(rows), K, p)`` (a flight
+        with fewer repeats its last)."""
         cache: dict[int, np.ndarray] = {}
         for i in rows:
             if i not in cache:
                 cache[i] = _single_candidates(plan, flights[i], plan.fixed_values[i], guesses[i])
         per_row = [cache[i] for i in rows]
-        tables = [np.stack([c[min(k, len(c) - 1)] for c in per_row]) for k in range(max(map(len, per_row)))]
-        return _ranked(tables, lambda s: _members(plan, stacked, s, rows), rank)
+        return np.stack([[c[min(k, len(c) - 1)] for k in range(max(map(len, per_row)))] for c in per_row])
 
     def batch_starts(rows):
         table = guess_table[rows]
         if np.all(np.isfinite(table)):
             return table
-        starts = _batched_starts(plan, flights, rows, table, lambda s: _members(plan, stacked, s, rows), rank)
+        starts = _batched_starts(plan, flights, rows, table)
         if starts is None:
             return single_starts(rows)
         vectorised[rows] = True
         return starts
 
     for (rows, size), shared in zip(pieces, sharing):
-        out, starts = run(rows, size, batch_starts, shared, release=RELEASE if jax.process_count() == 1 else 0.0)
+        out = run(rows, size, batch_starts, shared, release=RELEASE if jax.process_count() == 1 else 0.0)
         for key, value in out.items():
             outputs.setdefault(key, np.zeros((n,) + value.shape[1:], value.dtype))[rows] = value
-        start[rows] = starts
         done += len(rows)
         if progress is not None and len(rows):
             progress(done, n)
@@ -220,10 +213,11 @@ def fit_batch(
                               & (outputs["iterations"] < max_iterations))
     for rows in _chunks(released[np.argsort([groups[i] for i in released], kind="stable")], groups, size):
         budget = int(max_iterations - outputs["iterations"][rows].min())
-        out, _ = run(rows, size, lambda padded: outputs["theta"][padded], shared_of(pad(rows, size)), budget=budget)
+        out = run(rows, size, lambda padded: outputs["theta"][padded], shared_of(pad(rows, size)), budget=budget)
         used = outputs["iterations"][rows]
         for key, value in out.items():
-            outputs[key][rows] = value
+            if key != "start":  # the flight's start stays the one it started from
+                outputs[key][rows] = value
         outputs["iterations"][rows] = np.minimum(used + out["iterations"], max_iterations)
 
     rescued = 0
@@ -236,11 +230,10 @@ def fit_batch(
         retry = retry[:0]
     unguessed = np.full_like(guess_table, np.nan)
     for rows in _chunks(retry[np.argsort([groups[i] for i in retry], kind="stable")], groups, size):
-        out, starts = run(rows, size, lambda padded: single_starts(padded, unguessed), shared_of(pad(rows, size)))
+        out = run(rows, size, lambda padded: single_starts(padded, unguessed), shared_of(pad(rows, size)))
         better = out["status"] == _CONVERGED
         for key, value in out.items():
             outputs[key][rows[better]] = value[better]
-        start[rows[better]] = starts[better]
         rescued += int(better.sum())
 
     outputs["mask"] = stacked.mask
@@ -257,7 +250,7 @@ def fit_batch(
         values=_readonly(values),
         stderr=_readonly(stderr),
         best=_readonly(outputs["theta"]),
-        start=_readonly(start),
+        start=_readonly(outputs["start"]),
         covariance=_readonly(covariance),
         converged=_readonly(converged, bool),
         status=tuple(STATUS[int(s)] for s in outputs["status"]),

@@ -100,10 +100,11 @@ def _stacked(plan: _Plan, flights, n_stations: int, n_knots: int) -> FlightArray
 
 
 def _members(plan: _Plan, stacked: FlightArrays, starts: np.ndarray, rows: np.ndarray) -> Members:
-    """Members (one flight each) for the flights `rows` of `stacked`, from `starts`."""
-    data = FlightArrays(*(jnp.asarray(a[rows][:, None]) for a in (stacked.x, stacked.measured, stacked.mask,
-                                                                  stacked.constants, stacked.knots, stacked.splines)))
-    return Members(jnp.asarray(starts), jnp.asarray(plan.fixed_values[rows]), data)
+    """Members (one flight each; NumPy) for the flights `rows` of `stacked`, from
+    `starts` (``(len(rows), p)`` or candidates ``(len(rows), K, p)``)."""
+    data = FlightArrays(*(np.asarray(a)[rows][:, None] for a in (stacked.x, stacked.measured, stacked.mask,
+                                                                 stacked.constants, stacked.knots, stacked.splines)))
+    return Members(np.asarray(starts), np.asarray(plan.fixed_values[rows]), data)
 
 
 def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays:

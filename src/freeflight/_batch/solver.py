@@ -65,44 +65,70 @@ def _steps(jacobian, r, lam):
     return damped, gauss_newton, s[:, 0]
 
 
-def solve_members(kernel: Kernel, max_iterations, members: Members, slots, release=0.0):
-    """Batched differential corrections of every member from ``members.start``.
+def solve_members(kernel: Kernel, max_iterations, members: Members, slots, release=0.0, n_starts=1):
+    """Batched differential corrections of every member from the best of its
+    candidate starts ``members.start`` (``(B, K, p)``, or ``(B, p)`` for one).
 
-    Pure JAX (jit/shard_map it). The loop's first pass evaluates the start (one
-    evaluation site in the program keeps compilation short); every later pass is
-    one Levenberg-Marquardt (or Gauss-Newton) step for each active member.
-    With ``max_iterations=0`` only the start is evaluated.
+    Pure JAX (jit/shard_map it). The loop's first `n_starts` passes (traced, at
+    most K) evaluate candidate 0, 1, ... of every member and keep, per member, the
+    one whose residuals are smallest (the single fit's choice among its
+    candidates, made inside one program); every later pass is one
+    Levenberg-Marquardt (or Gauss-Newton) step for each active member. One
+    evaluation site in the program keeps compilation short. With
+    ``max_iterations=0`` only the candidates are evaluated.
 
     `release` (traced): end the loop once no more than this fraction of the members is still
     active (their status stays max-iterations), so that a few slow flights do not
     hold a whole block; the caller resumes them together.
 
     Returns a dict of arrays with leading axis B: ``theta`` (final or best
-    iterate), ``residuals``, ``jacobian`` (with respect to theta), ``status``
-    (index into `STATUS`), ``iterations`` and ``start_ok``.
+    iterate), ``start`` (the candidate chosen), ``residuals``, ``jacobian`` (with
+    respect to theta), ``status`` (index into `STATUS`), ``iterations`` and
+    ``start_ok``.
     """
-    start, fixed, data = members.start, members.fixed, members.data
-    b, p = start.shape
+    fixed, data = members.fixed, members.data
+    candidates = members.start if members.start.ndim == 3 else members.start[:, None, :]
+    b, n_candidates, p = candidates.shape
+    start = candidates[:, 0]
+    n_starts = jnp.clip(n_starts, 1, n_candidates)
     m = data.mask[0].size
-    ones = jnp.ones(b, bool)
     state = dict(
         k=jnp.asarray(0), u=jnp.zeros_like(start), r=jnp.zeros((b, m)), jac=jnp.zeros((b, m, p)),
-        loss=jnp.full(b, jnp.inf), lam=jnp.ones(b), ceiling=jnp.ones(b), active=ones,
-        good=ones, status=jnp.full(b, _MAX_ITERATIONS), iterations=jnp.zeros(b, int), scale=jnp.ones_like(start),
-        start=start, fixed=fixed, data=data,
+        loss=jnp.full(b, jnp.inf), lam=jnp.ones(b), ceiling=jnp.ones(b), active=jnp.ones(b, bool),
+        good=jnp.zeros(b, bool), status=jnp.full(b, _MAX_ITERATIONS), iterations=jnp.zeros(b, int),
+        scale=jnp.ones_like(start), start=start, chosen=start, fixed=fixed, data=data,
     )
 
     def cond(s):
         still = jnp.sum(s["active"])
-        return (s["k"] <= max_iterations) & (still > 0) & ((s["k"] == 0) | (still > release * b))
+        ranking = s["k"] < n_starts
+        return (s["k"] < max_iterations + n_starts) & (still > 0) & (ranking | (still > release * b))
 
     def small(correction, s):  # in scaled unknowns: theta = start + scale * u
         theta = jnp.abs(s["start"] + s["scale"] * s["u"])
         return jnp.all(jnp.abs(correction) <= kernel.atol + kernel.rtol * theta / s["scale"], axis=1)
 
-    def first(s, r, jac, ok):
-        """The start evaluated: scales, and members that cannot start set aside."""
-        good = ok & jnp.all(jnp.isfinite(jac), axis=(1, 2))
+    def candidate(s, r, jac, ok):
+        """Candidate ``k`` evaluated: kept where it fits better than those before."""
+        ok = ok & jnp.all(jnp.isfinite(jac), axis=(1, 2))
+        loss = jnp.where(ok, 0.5 * jnp.sum(r**2, axis=1), jnp.inf)
+        better = loss < s["loss"]
+        if n_candidates > 1:
+            point = jax.lax.dynamic_index_in_dim(candidates, s["k"], axis=1, keepdims=False)
+        else:
+            point = start
+
+        def pick(new, old):
+            return jnp.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+        s = dict(s, r=pick(r, s["r"]), jac=pick(jac, s["jac"]), loss=pick(loss, s["loss"]), good=pick(ok, s["good"]))
+        s = dict(s, start=pick(point, s["start"]))
+        s = dict(s, chosen=s["start"])
+        return jax.lax.cond(s["k"] == n_starts - 1, first, lambda s: dict(s, k=s["k"] + 1), s)
+
+    def first(s):
+        """The chosen start of every member: scales, and members that cannot start set aside."""
+        good, r, jac = s["good"], s["r"], s["jac"]
         scale = _column_scale(jac)
         jac = jnp.where(good[:, None, None], jac * scale[:, None, :], 0.0)
         r = jnp.where(good[:, None], r, 0.0)
@@ -160,22 +186,29 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, relea
         )
 
     def body(s):
-        starting = s["k"] == 0
+        ranking = s["k"] < n_starts
         damped, gauss_newton, _ = _steps(s["jac"], s["r"], s["lam"] if kernel.damped else jnp.zeros(b))
         # What the Gauss-Newton correction would gain: k standard errors away from
         # the minimum, gain / loss ~ k^2 / (n - p).
         gain = s["loss"] - 0.5 * jnp.sum((s["r"] + jnp.einsum("bmp,bp->bm", s["jac"], gauss_newton)) ** 2, axis=1)
-        done = ~starting & s["active"] & small(gauss_newton, s)
+        done = ~ranking & s["active"] & small(gauss_newton, s)
         floor = gain <= FLOOR * kernel.integrator.rtol * s["loss"] + kernel.atol**2
         delta = jnp.where((s["active"] & ~done)[:, None], damped if kernel.damped else gauss_newton, 0.0)
-        point = jnp.where(starting, s["start"], s["start"] + s["scale"] * (s["u"] + delta))
+        if n_candidates > 1:
+            trial = jax.lax.dynamic_index_in_dim(candidates, jnp.minimum(s["k"], n_candidates - 1), axis=1,
+                                                 keepdims=False)
+        else:
+            trial = start
+        point = jnp.where(ranking, trial, s["start"] + s["scale"] * (s["u"] + delta))
         r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"])
-        return jax.lax.cond(starting, lambda: first(s, r_t, j_t, ok_t), lambda: step(s, delta, done, floor, r_t, j_t, ok_t))
+        return jax.lax.cond(ranking, lambda: candidate(s, r_t, j_t, ok_t),
+                            lambda: step(s, delta, done, floor, r_t, j_t, ok_t))
 
     final = jax.lax.while_loop(cond, body, state)
     good, scale = final["good"], final["scale"]
     return dict(
-        theta=jnp.where(good[:, None], final["start"] + scale * final["u"], start),
+        theta=jnp.where(good[:, None], final["start"] + scale * final["u"], final["chosen"]),
+        start=final["chosen"],
         residuals=final["r"],
         jacobian=final["jac"] / scale[:, None, :],
         status=final["status"],
@@ -194,7 +227,7 @@ def _compiled(kernel: Kernel, devices: tuple):
         return jax.jit(block), None
     mesh = Mesh(np.array(devices), ("flights",))
     spec, replicated = PartitionSpec("flights"), PartitionSpec()
-    mapped = jax.shard_map(block, mesh=mesh, in_specs=(replicated, spec, replicated, replicated),
+    mapped = jax.shard_map(block, mesh=mesh, in_specs=(replicated, spec, replicated, replicated, replicated),
                            out_specs=spec, check_vma=False)
     return jax.jit(mapped), NamedSharding(mesh, spec)
 
@@ -205,13 +238,20 @@ def _compiled(kernel: Kernel, devices: tuple):
 RELEASE = 1 / 32
 
 
+#: Candidate starts per member in the compiled solve: fewer are padded (by
+#: repeating the last, never evaluated), so that one program serves every call.
+STARTS = 4
+
+
 def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int = 100, devices=None,
                 release: float = 0.0) -> dict:
     """`solve_members` compiled (and sharded over `devices`), results as NumPy.
 
-    With shared steps the integrations of a block interact at the level of the
-    integrator's tolerance (1e-6 relative by default), below the termination
-    tolerance: results equal single fits to a few thousandths of a standard error.
+    ``members.start`` is ``(B, p)`` or ``(B, K, p)`` candidates per member (padded
+    to `STARTS`). With shared steps the integrations of a block interact at the
+    level of the integrator's tolerance (1e-6 relative by default), below the
+    termination tolerance: results equal single fits to a few thousandths of a
+    standard error.
 
     The member count must be a multiple of the device count; each device fits an
     equal block. In a multi-process run (``jax.process_count() > 1``) `members`
@@ -220,41 +260,40 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     """
     devices = tuple(devices or jax.devices())
     function, sharding = _compiled(kernel, devices)
-    slots = tuple(jnp.asarray(s) for s in slots)
+    candidates = np.asarray(members.start)
+    candidates = candidates if candidates.ndim == 3 else candidates[:, None, :]
+    count = candidates.shape[1]
+    width = -(-count // STARTS) * STARTS
+    candidates = np.concatenate([candidates, np.repeat(candidates[:, -1:], width - count, axis=1)], axis=1)
+    members = jax.tree.map(np.asarray, eqx.tree_at(lambda m: m.start, members, candidates))
+    slots = tuple(np.asarray(s) for s in slots)
+    arguments = (np.asarray(max_iterations), np.asarray(release), np.asarray(count))
 
-    def call(members, iterations, release):
-        arguments = tuple(jnp.asarray(a) for a in (iterations, release))
-        if sharding is not None:  # several processes: one global program
-            members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, np.asarray(a)), members)
-            out = function(arguments[0], members, slots, *arguments[1:])
-            return {k: _local(v) for k, v in out.items()}
-        # One process: every device gets its block of members as its own call, made
-        # from a thread of its own. XLA's CPU client runs a call on the thread that
-        # makes it (two calls from one thread ran one after the other: no gain from
-        # two devices), and releases Python's lock meanwhile, so the threads' calls
-        # run side by side. (One shard_map program over several CPU host devices
-        # deadlocked here from ~64 flights per device: jax 0.10.2, XLA CPU.)
-        size = members.start.shape[0] // len(devices)
-
-        placed = []
-        for i, device in enumerate(devices):
-            part = jax.tree.map(lambda a: jax.device_put(a[i * size:(i + 1) * size], device), members)
-            placed.append((part, jax.device_put((arguments, slots), device)))
-        jax.block_until_ready(placed)
+    if sharding is not None:  # several processes: one global program
+        members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, a), members)
+        out = function(arguments[0], members, slots, *arguments[1:])
+        return {k: _local(v) for k, v in out.items()}
+    # One process: every device gets its block of members as its own call, made
+    # from a thread of its own. XLA's CPU client runs a call on the thread that
+    # makes it (two calls from one thread ran one after the other: no gain from two
+    # devices), and releases Python's lock meanwhile, so the threads' calls run side
+    # by side. (One shard_map program over several CPU host devices deadlocked here
+    # from ~64 flights per device, jax 0.10.2: likely the batched-LAPACK deadlock
+    # `_steps` describes; not tried again.)
+    size = candidates.shape[0] // len(devices)
+    if len(devices) == 1:
+        parts = [function(arguments[0], members, slots, *arguments[1:])]
+    else:
+        placed = [jax.device_put((jax.tree.map(lambda a: a[i * size:(i + 1) * size], members), slots, arguments), d)
+                  for i, d in enumerate(devices)]
 
         def block(i):
-            part, (arguments, slots) = placed[i]
-            out = function(arguments[0], part, slots, *arguments[1:])
-            return {k: np.asarray(v) for k, v in out.items()}
+            part, slots, arguments = placed[i]
+            return jax.block_until_ready(function(arguments[0], part, slots, *arguments[1:]))
 
-        if len(devices) == 1:
-            parts = [block(0)]
-        else:
-            with ThreadPoolExecutor(len(devices)) as pool:
-                parts = list(pool.map(block, range(len(devices))))
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-    return call(members, max_iterations, release)
+        with ThreadPoolExecutor(len(devices)) as pool:
+            parts = list(pool.map(block, range(len(devices))))
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
 
 def _local(array) -> np.ndarray:

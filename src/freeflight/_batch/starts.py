@@ -29,19 +29,6 @@ def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
     return candidates
 
 
-def _ranked(tables: list, members_of, rank) -> np.ndarray:
-    """Per flight (row), the candidate table whose start simulates closest to its
-    data, evaluated by the batch program itself stopped after the start (`rank`)."""
-    if len(tables) == 1:
-        return tables[0]
-    ssr = []
-    for table in tables:
-        out = rank(members_of(table))
-        ssr.append(np.where(out["start_ok"], np.sum(out["residuals"] ** 2, axis=1), np.inf))
-    best = np.argmin(np.stack(ssr), axis=0)
-    return np.stack(tables)[best, np.arange(len(tables[0]))]
-
-
 def _pitch_cubic_candidates(plan: _Plan, x, alpha, fixed: dict) -> list[dict]:
     """`_start.pitch_cubic_start`'s Eq. A2 candidates (full and linear) for many
     flights at common stations `x` with every alpha measured, vectorised.
@@ -87,14 +74,14 @@ def _eq_a2_batch(plan, x, alpha, columns, fixed):
     return out
 
 
-def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray, members_of, rank) -> np.ndarray | None:
-    """Starting values for flights `rows` without calling the model's heuristic per
-    flight, or None when no vectorised heuristic applies.
+def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray) -> np.ndarray | None:
+    """Candidate starts ``(len(rows), K, p)`` for flights `rows` without calling the
+    model's heuristic per flight, or None when no vectorised heuristic applies.
 
-    `pitch-cubic`: the Eq. A2 candidates vectorised, each flight starting from the
-    candidate that simulates closest to its data (as `Problem.starting_values`
-    does; the single fit's third candidate, a frequency search, is left to the
-    rescue round because it costs ~35 ms per flight).
+    `pitch-cubic`: the Eq. A2 candidates vectorised; the batch solve starts each
+    flight from the one that simulates closest to its data (as
+    `Problem.starting_values` does; the single fit's third candidate, a frequency
+    search, is left to the rescue round because it costs ~35 ms per flight).
     """
     model = plan.model
     if model.start is not pitch_cubic_start:
@@ -120,4 +107,4 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray, members_of, r
             fallback = defaults.get(base, np.full(len(rows), model.held.get(base, 0.0)))
             table[:, j] = np.where(np.isfinite(table[:, j]), table[:, j], fallback)
         tables.append(table)
-    return _ranked(tables, members_of, rank)
+    return np.stack(tables, axis=1)
