@@ -15,12 +15,17 @@ The floor: the floating-point work of the forward-mode integrations of one fit,
     evaluations x steps x stages x (RHS + p tangent JVPs + RK update) flops,
 
 with the steps of one flight's Tsit5 integration (the default rtol = atol) measured and
-the evaluations per fit taken from the run (iterations + the start + the ranking
-of the two Eq. A2 candidates). In time,
+the evaluations per fit taken from the run (iterations + the two Eq. A2
+candidates, one of which is the start). In time,
 the floor is those flops at the machine's float64 matrix-product rate (measured in
 the same run); `times_floor` says how far the batch is from it.
 
-Usage: ``python benchmarks/b3_throughput.py [--sizes 1 10 100 1000 10000] [--devices 1]
+Rows: one process on one CPU device (the plain call), and on two (every core a
+device, `freeflight.use_cpu_cores(2)`); optionally (``--processes 2``) two
+processes, each pinned to one core and fitting half of the flights, started
+together after compiling.
+
+Usage: ``python benchmarks/b3_throughput.py [--sizes 1 10 100 1000 10000] [--devices 1 2] [--processes 1]
 [--chunk N] [--quick]``
 """
 
@@ -88,35 +93,98 @@ def _seconds(function) -> float:
     return time.perf_counter() - began
 
 
-def worker(n: int, chunk: int | None, seed: int) -> dict:
+def worker(n: int, chunk: int | None, seed: int, part: int = 0, parts: int = 1, barrier: str | None = None,
+           devices: int = 1) -> dict:
+    """Fit flights ``part::parts`` of the N generated (all of them for one process)
+    on `devices` CPU devices (`freeflight.use_cpu_cores`).
+
+    With several processes each is pinned to its own core before JAX starts, and
+    they start fitting together once every one has compiled (`barrier`: a folder
+    where each announces it is ready and waits for ``go``)."""
     import warnings
 
-    import jax
-
+    if parts > 1:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[part % len(os.sched_getaffinity(0))]})
     import freeflight as ff
+
+    if devices > 1:
+        ff.use_cpu_cores(devices)
+    import jax
 
     warnings.simplefilter("ignore")
     flights, truth = C.monte_carlo(n, seed=seed)
+    flights, truth = flights[part::parts], truth[part::parts]
     devices = len(jax.devices())
     per_call = (chunk or ff._batch.DEFAULT_CHUNK.get(jax.devices()[0].platform, ff._batch.DEFAULT_CHUNK_ACCELERATOR))
-    warm = min(n, per_call * devices)
+    warm = min(len(flights), per_call * devices)
     began = time.perf_counter()
     ff.fit_batch("pitch-cubic", flights[:warm], chunk_size=chunk)  # compiles the chunk shape
     ff.Problem.build(ff.models.get("pitch-cubic"), flights[:1]).starting_values()  # and a rescue's start
     compile_and_first = time.perf_counter() - began
+    if barrier:
+        open(os.path.join(barrier, f"ready{part}"), "w").close()
+        while not os.path.exists(os.path.join(barrier, "go")):
+            time.sleep(0.001)
+    start_time = time.time()
     wall, cpu = time.perf_counter(), time.process_time()
     result = ff.fit_batch("pitch-cubic", flights, chunk_size=chunk)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     ok = result.converged
     pull = np.abs(result.values[ok] - truth[ok]) / result.stderr[ok]
     return {
-        "n": n, "devices": devices, "chunk_size": result.info["chunk_size"], "seconds": wall, "cpu_seconds": cpu,
-        "fits_per_second": n / wall, "peak_rss_mb": C.peak_rss_mb(), "converged": int(ok.sum()),
-        "median_iterations": float(np.median(result.iterations)), "max_iterations": int(result.iterations.max()),
-        "mean_iterations": float(np.mean(result.iterations)), "modes": sorted(set(result.info["modes"])),
-        "rescued": result.info["rescued"], "warm_up_s": compile_and_first,
-        "within_3_stderr": float(np.mean(pull < 3)) if pull.size else float("nan"),
+        "n": len(flights), "devices": devices, "chunk_size": result.info["chunk_size"], "seconds": wall,
+        "cpu_seconds": cpu, "fits_per_second": len(flights) / wall, "peak_rss_mb": C.peak_rss_mb(),
+        "converged": int(ok.sum()), "median_iterations": float(np.median(result.iterations)),
+        "max_iterations": int(result.iterations.max()), "mean_iterations": float(np.mean(result.iterations)),
+        "modes": sorted(set(result.info["modes"])), "rescued": result.info["rescued"],
+        "warm_up_s": compile_and_first, "within_3_stderr": float(np.mean(pull < 3)) if pull.size else float("nan"),
+        "start_time": start_time, "end_time": start_time + wall,
     }
+
+
+def run_processes(n: int, processes: int, devices: int, chunk: int | None, seed: int) -> dict:
+    """One B3 row: `processes` worker processes (each pinned to a core when there
+    are several) fitting their shares of the same N flights side by side; the
+    time is from their common start to the last one's end."""
+    import tempfile
+
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory() as barrier:
+        running = []
+        for part in range(processes):
+            command = [sys.executable, __file__, "--worker", str(n), "--seed", str(seed), "--part", str(part),
+                       "--parts", str(processes), "--barrier", barrier, "--devices", str(devices)]
+            if chunk:
+                command += ["--chunk", str(chunk)]
+            running.append(subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                            env=env))
+        while not all(os.path.exists(os.path.join(barrier, f"ready{i}")) for i in range(processes)):
+            if any(p.poll() not in (None, 0) for p in running):
+                break
+            time.sleep(0.01)
+        open(os.path.join(barrier, "go"), "w").close()
+        parts = []
+        for p in running:
+            out, err = p.communicate()
+            if p.returncode:
+                print(err[-3000:], file=sys.stderr)
+                raise SystemExit(f"B3 worker for N = {n} failed")
+            parts.append(json.loads(out.strip().splitlines()[-1]))
+    wall = max(r["end_time"] for r in parts) - min(r["start_time"] for r in parts)
+    weights = np.array([r["n"] for r in parts], dtype=float) / n
+    row = {
+        "n": n, "processes": processes, "devices": devices, "chunk_size": parts[0]["chunk_size"], "seconds": wall,
+        "cpu_seconds": sum(r["cpu_seconds"] for r in parts), "fits_per_second": n / wall,
+        "peak_rss_mb": sum(r["peak_rss_mb"] for r in parts), "converged": sum(r["converged"] for r in parts),
+        "median_iterations": float(np.median([r["median_iterations"] for r in parts])),
+        "max_iterations": max(r["max_iterations"] for r in parts),
+        "mean_iterations": float(np.dot(weights, [r["mean_iterations"] for r in parts])),
+        "modes": sorted({m for r in parts for m in r["modes"]}), "rescued": sum(r["rescued"] for r in parts),
+        "warm_up_s": max(r["warm_up_s"] for r in parts),
+        "within_3_stderr": float(np.dot(weights, [r["within_3_stderr"] for r in parts])),
+        "per_process_seconds": [r["seconds"] for r in parts],
+    }
+    return row
 
 
 def loops(n_fit: int = 40, n_scipy: int = 5, seed: int = 0) -> dict:
@@ -151,38 +219,39 @@ def loops(n_fit: int = 40, n_scipy: int = 5, seed: int = 0) -> dict:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000, 10000])
-    parser.add_argument("--devices", type=int, nargs="+", default=[1], help="host devices (CPU cores to use)")
+    parser.add_argument("--devices", type=int, nargs="+", default=[1, 2],
+                        help="CPU devices per process (freeflight.use_cpu_cores; default: 1 and 2)")
     parser.add_argument("--chunk", type=int, default=None, help="chunk_size per device (default: fit_batch's)")
     parser.add_argument("--quick", action="store_true", help="sizes up to 1,000")
     parser.add_argument("--name", default="b3_throughput", help="results/NAME.json")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--loops", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--processes", type=int, nargs="+", default=[1],
+                        help="worker processes, each pinned to a core and fitting its share (default: 1)")
+    parser.add_argument("--part", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--parts", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--barrier", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.chunk, args.seed)))
+        print(json.dumps(worker(args.worker, args.chunk, args.seed, args.part, args.parts, args.barrier,
+                                args.devices[0])))
         return
     if args.loops:
         print(json.dumps(loops(seed=args.seed)))
         return
     sizes = [s for s in args.sizes if not args.quick or s <= 1000]
     rows = []
-    for devices in args.devices:
-        for n in sizes:
-            env = dict(os.environ)
-            if devices > 1:
-                env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
-            command = [sys.executable, __file__, "--worker", str(n), "--seed", str(args.seed)]
-            if args.chunk:
-                command += ["--chunk", str(args.chunk)]
-            done = subprocess.run(command, capture_output=True, text=True, env=env)
-            if done.returncode:
-                print(done.stderr[-3000:], file=sys.stderr)
-                raise SystemExit(f"B3 worker for N = {n} failed")
-            row = json.loads(done.stdout.strip().splitlines()[-1])
-            rows.append(row)
-            print(f"  N = {n:6d}, {row['devices']} device(s): {row['fits_per_second']:8.1f} fits/s, "
-                  f"peak RSS {row['peak_rss_mb']:.0f} MB, {row['converged']} converged", flush=True)
+    for processes in args.processes:
+        for devices in args.devices:
+            for n in sizes:
+                if (processes > 1 or devices > 1) and n < 1000:  # pays off for large batches only
+                    continue
+                row = run_processes(n, processes, devices, args.chunk, args.seed)
+                rows.append(row)
+                print(f"  N = {n:6d}, {processes} process(es) x {row['devices']} device(s): "
+                      f"{row['fits_per_second']:8.1f} fits/s, peak RSS {row['peak_rss_mb']:.0f} MB, "
+                      f"{row['converged']} converged", flush=True)
     done = subprocess.run([sys.executable, __file__, "--loops", "--seed", str(args.seed)], capture_output=True,
                           text=True)
     if done.returncode:
@@ -197,13 +266,13 @@ def main(argv=None):
     per_evaluation = flops_per_evaluation(steps)
     gflops = matmul_gflops()
     for row in rows:
-        evaluations = row["mean_iterations"] + 1 + 2  # + the start, + ranking two candidates
+        evaluations = row["mean_iterations"] + 2  # + the two Eq. A2 candidates (the start is one)
         row["floor_mflop_per_fit"] = evaluations * per_evaluation / 1e6
         row["achieved_mflops"] = row["floor_mflop_per_fit"] * row["fits_per_second"]
         # The floor in time: the integrations' flops at the machine's matmul rate.
         row["floor_fits_per_second"] = gflops * 1e3 / row["floor_mflop_per_fit"]
         row["times_floor"] = row["floor_fits_per_second"] / row["fits_per_second"]
-    columns = ["n", "devices", "chunk_size", "seconds", "fits_per_second", "peak_rss_mb", "converged",
+    columns = ["n", "processes", "devices", "chunk_size", "seconds", "fits_per_second", "peak_rss_mb", "converged",
                "median_iterations", "max_iterations", "floor_mflop_per_fit", "achieved_mflops",
                "floor_fits_per_second", "times_floor"]
     print(C.table(rows, columns, "B3: batch throughput (goal: >= 1,000 fits/s at N = 10,000, < 2 GB)"))

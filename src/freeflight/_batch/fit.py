@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
@@ -19,6 +20,7 @@ import numpy as np
 from .._data import as_flights
 from .._errors import ParameterError
 from .._simulate import Integrator
+from .cores import one_blas_thread
 from .kernel import Kernel
 from .plan import _check_flights, _guess_table, _members, _plan, _stacked
 from .result import BatchResult, _readonly, _statistics
@@ -65,6 +67,7 @@ def _padded_size(n: int, chunk: int, multiple: int) -> int:
     return max(multiple, -(-size // multiple) * multiple)
 
 
+@one_blas_thread
 def fit_batch(
     model,
     flights,
@@ -169,14 +172,17 @@ def fit_batch(
     if jax.process_count() > 1:  # one program everywhere: share steps only where every process can
         sharing = _agree_on_sharing(sharing)
 
-    def run(rows, size, starts_of, shared, budget=max_iterations, release=0.0):
-        """Fit flights `rows` (padded to `size` members) from the candidate starts
-        ``starts_of(padded)`` (``(size, p)`` or ``(size, K, p)``, ranked in the solve)."""
+    def prepare(rows, size, starts_of, shared):
+        """The kernel and members fitting flights `rows` (padded to `size` members)
+        from the candidate starts ``starts_of(padded)`` (``(size, p)`` or
+        ``(size, K, p)``, ranked in the solve)."""
         padded = pad(rows, size)
-        out = run_members(dataclasses.replace(kernel, shared_steps=shared),
-                          _members(plan, stacked, starts_of(padded), padded), slots, max_iterations=budget,
-                          devices=devices, release=release)
         modes.append("shared-steps" if shared else "per-flight")
+        return dataclasses.replace(kernel, shared_steps=shared), _members(plan, stacked, starts_of(padded), padded)
+
+    def run(rows, size, starts_of, shared, budget=max_iterations, release=0.0):
+        out = run_members(*prepare(rows, size, starts_of, shared), slots, max_iterations=budget, devices=devices,
+                          release=release)
         return {k: v[: len(rows)] for k, v in out.items()}
 
     def single_starts(rows, guesses=guess_table):
@@ -199,13 +205,27 @@ def fit_batch(
         vectorised[rows] = True
         return starts
 
-    for (rows, size), shared in zip(pieces, sharing):
-        out = run(rows, size, batch_starts, shared, release=RELEASE if jax.process_count() == 1 else 0.0)
-        for key, value in out.items():
-            outputs.setdefault(key, np.zeros((n,) + value.shape[1:], value.dtype))[rows] = value
+    def gather(rows, fitting):
+        nonlocal done
+        for key, value in fitting.result().items():
+            outputs.setdefault(key, np.zeros((n,) + value.shape[1:], value.dtype))[rows] = value[: len(rows)]
         done += len(rows)
         if progress is not None and len(rows):
             progress(done, n)
+
+    # The chunks, fitted by a thread of their own: the host computes the next
+    # chunk's starting values while the devices fit the current one.
+    release = RELEASE if jax.process_count() == 1 else 0.0
+    with ThreadPoolExecutor(1) as runner:
+        pending = None
+        for (rows, size), shared in zip(pieces, sharing):
+            prepared = prepare(rows, size, batch_starts, shared)
+            if pending is not None:
+                gather(*pending)
+            pending = rows, runner.submit(run_members, *prepared, slots, max_iterations=max_iterations,
+                                          devices=devices, release=release)
+        if pending is not None:
+            gather(*pending)
 
     # The few slow flights released by their chunks, resumed together from their best
     # iterate (same groups, so shared steps where they were shared).
