@@ -53,4 +53,4 @@ else
 fi
 
 SMALL=$(( N < 1000 ? N : 1000 ))
-"$PY" benchmarks/b3_throughput.py --sizes "$SMALL" "$N" --chunk "$CHUNK" --name "$NAME"
+"$PY" benchmarks/b3_throughput.py --sizes "$SMALL" "$N" --devices 1 --chunk "$CHUNK" --name "$NAME"
