@@ -108,22 +108,19 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, relea
         theta = jnp.abs(s["start"] + s["scale"] * s["u"])
         return jnp.all(jnp.abs(correction) <= kernel.atol + kernel.rtol * theta / s["scale"], axis=1)
 
-    def candidate(s, r, jac, ok):
-        """Candidate ``k`` evaluated: kept where it fits better than those before."""
+    def candidate(s, point, r, jac, ok):
+        """Candidate ``k`` (`point`) evaluated: kept where it fits better than those
+        before; after the last, `first`."""
         ok = ok & jnp.all(jnp.isfinite(jac), axis=(1, 2))
         loss = jnp.where(ok, 0.5 * jnp.sum(r**2, axis=1), jnp.inf)
         better = loss < s["loss"]
-        if n_candidates > 1:
-            point = jax.lax.dynamic_index_in_dim(candidates, s["k"], axis=1, keepdims=False)
-        else:
-            point = start
 
         def pick(new, old):
             return jnp.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
-        s = dict(s, r=pick(r, s["r"]), jac=pick(jac, s["jac"]), loss=pick(loss, s["loss"]), good=pick(ok, s["good"]))
-        s = dict(s, start=pick(point, s["start"]))
-        s = dict(s, chosen=s["start"])
+        chosen = pick(point, s["start"])
+        s = dict(s, r=pick(r, s["r"]), jac=pick(jac, s["jac"]), loss=pick(loss, s["loss"]), good=pick(ok, s["good"]),
+                 start=chosen, chosen=chosen)
         return jax.lax.cond(s["k"] == n_starts - 1, first, lambda s: dict(s, k=s["k"] + 1), s)
 
     def first(s):
@@ -201,7 +198,7 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, relea
             trial = start
         point = jnp.where(ranking, trial, s["start"] + s["scale"] * (s["u"] + delta))
         r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"])
-        return jax.lax.cond(ranking, lambda: candidate(s, r_t, j_t, ok_t),
+        return jax.lax.cond(ranking, lambda: candidate(s, trial, r_t, j_t, ok_t),
                             lambda: step(s, delta, done, floor, r_t, j_t, ok_t))
 
     final = jax.lax.while_loop(cond, body, state)
