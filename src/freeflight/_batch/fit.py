@@ -102,7 +102,8 @@ def fit_batch(
     - `max_iterations`: solver steps per flight.
     - `chunk_size`: flights per compiled call and device (default 64 on a CPU,
       8192 on an accelerator); memory grows linearly with it.
-    - `devices`: devices to shard each chunk over (default ``jax.devices()``).
+    - `devices`: devices to shard each chunk over (default ``jax.devices()``: every
+      CPU core once `use_cpu_cores` was called, every GPU).
     - `progress`: called on the host as ``progress(done, total)`` (flights) after
       every chunk.
     - `shared_steps`: share one step sequence among flights with identical
