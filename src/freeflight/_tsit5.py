@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import diffrax
 import jax
+import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
@@ -56,7 +57,7 @@ class UnrolledTsit5(diffrax.Tsit5):
             increments.append(terms.prod(f, dt))
         y1 = y  # the last stage's point is the solution (first same as last)
         error = jtu.tree_map(lambda *k: _combine(None, tableau.b_error, k), *increments)
-        dense = dict(y0=y0, y1=y1, k=jtu.tree_map(lambda *k: jax.numpy.stack(k), *increments))
+        dense = dict(y0=y0, y1=y1, k=jtu.tree_map(lambda *k: jnp.stack(k), *increments))
         return y1, error, dense, f, diffrax.RESULTS.successful
 
 

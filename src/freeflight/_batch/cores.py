@@ -18,8 +18,9 @@ def use_cpu_cores(count: int | None = None) -> int:
     XLA runs a compiled call on one core; `fit_batch` splits each chunk over
     ``jax.devices()`` and runs the blocks side by side, one thread per device, so
     with every core a device it uses every core (measured on the 2-core benchmark
-    machine: 1.5x the fits per second of one device; B3 in benchmarks/README.md). It is JAX's ``jax_num_cpu_devices``
-    setting (the same as ``XLA_FLAGS=--xla_force_host_platform_device_count=N``):
+    machine: 1.4-1.5x the fits per second of one device; B3 in
+    benchmarks/README.md). It is JAX's ``jax_num_cpu_devices`` setting (the same as
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``):
     it must be made before JAX's first computation in the process, so call it
     right after ``import freeflight``. It does not change single fits, which run
     on the first device.
@@ -51,7 +52,7 @@ def one_blas_thread(function):
     the starting values in NumPy), too small to gain from threads, yet OpenBLAS
     keeps its idle threads spinning: on the 2-core benchmark machine one process
     kept both cores busy (1.77 cores of CPU time) for the work of one, and two
-    devices gained 1.1x. With one thread: 1.0 cores, and two devices 1.5x.
+    devices gained 1.1x. With one thread: 1.0 cores, and two devices 1.4-1.5x.
     """
     @functools.wraps(function)
     def wrapped(*args, **kwargs):

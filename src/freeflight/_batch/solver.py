@@ -191,11 +191,7 @@ def solve_members(kernel: Kernel, max_iterations, members: Members, slots, relea
         done = ~ranking & s["active"] & small(gauss_newton, s)
         floor = gain <= FLOOR * kernel.integrator.rtol * s["loss"] + kernel.atol**2
         delta = jnp.where((s["active"] & ~done)[:, None], damped if kernel.damped else gauss_newton, 0.0)
-        if n_candidates > 1:
-            trial = jax.lax.dynamic_index_in_dim(candidates, jnp.minimum(s["k"], n_candidates - 1), axis=1,
-                                                 keepdims=False)
-        else:
-            trial = start
+        trial = jax.lax.dynamic_index_in_dim(candidates, jnp.minimum(s["k"], n_candidates - 1), axis=1, keepdims=False)
         point = jnp.where(ranking, trial, s["start"] + s["scale"] * (s["u"] + delta))
         r_t, j_t, ok_t = _evaluate(kernel, point, s["fixed"], slots, s["data"])
         return jax.lax.cond(ranking, lambda: candidate(s, trial, r_t, j_t, ok_t),
@@ -264,12 +260,15 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     candidates = np.concatenate([candidates, np.repeat(candidates[:, -1:], width - count, axis=1)], axis=1)
     members = jax.tree.map(np.asarray, eqx.tree_at(lambda m: m.start, members, candidates))
     slots = tuple(np.asarray(s) for s in slots)
-    arguments = (np.asarray(max_iterations), np.asarray(release), np.asarray(count))
+    scalars = (np.asarray(max_iterations), np.asarray(release), np.asarray(count))
+
+    def call(members, slots, scalars):
+        iterations, release, count = scalars
+        return function(iterations, members, slots, release, count)
 
     if sharding is not None:  # several processes: one global program
         members = jax.tree.map(lambda a: jax.make_array_from_process_local_data(sharding, a), members)
-        out = function(arguments[0], members, slots, *arguments[1:])
-        return {k: _local(v) for k, v in out.items()}
+        return {k: _local(v) for k, v in call(members, slots, scalars).items()}
     # One process: every device gets its block of members as its own call, made
     # from a thread of its own. XLA's CPU client runs a call on the thread that
     # makes it (two calls from one thread ran one after the other: no gain from two
@@ -279,17 +278,12 @@ def run_members(kernel: Kernel, members: Members, slots, *, max_iterations: int 
     # `_steps` describes; not tried again.)
     size = candidates.shape[0] // len(devices)
     if len(devices) == 1:
-        parts = [function(arguments[0], members, slots, *arguments[1:])]
+        parts = [call(members, slots, scalars)]
     else:
-        placed = [jax.device_put((jax.tree.map(lambda a: a[i * size:(i + 1) * size], members), slots, arguments), d)
+        placed = [jax.device_put((jax.tree.map(lambda a: a[i * size:(i + 1) * size], members), slots, scalars), d)
                   for i, d in enumerate(devices)]
-
-        def block(i):
-            part, slots, arguments = placed[i]
-            return jax.block_until_ready(function(arguments[0], part, slots, *arguments[1:]))
-
         with ThreadPoolExecutor(len(devices)) as pool:
-            parts = list(pool.map(block, range(len(devices))))
+            parts = list(pool.map(lambda p: jax.block_until_ready(call(*p)), placed))
     return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
 
