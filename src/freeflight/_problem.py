@@ -24,7 +24,7 @@ from ._data import Flights, as_flights
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._model import Model
 from ._parameters import Layout, split_name
-from ._simulate import FlightArrays, Integrator, observe_flights, solve_flight, stack_flights
+from ._simulate import FlightArrays, Integrator, observe_flights, over_flights, solve_flight, stack_flights
 from ._start import default_start
 
 
@@ -75,7 +75,7 @@ def _jacobian_at(model, integrator, u, arrays: Arrays):
 
         return jax.jacfwd(observed, has_aux=True)(local)  # (S, C, K), (S, C)
 
-    local_jacobian, observed = jax.vmap(one)(full[slots], data.x, data.constants, data.knots, data.splines)
+    local_jacobian, observed = over_flights(one, full[slots], data.x, data.constants, data.knots, data.splines)
     measured = data.mask > 0
     residuals = jnp.where(measured, data.measured - observed, 0.0).ravel()
     # Column p of the fit's Jacobian collects every local derivative whose slot is p

@@ -201,10 +201,20 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
     return jnp.where(ok, solution.ys, jnp.inf), jnp.where(ok, observed, jnp.inf), solution.result
 
 
+def over_flights(function, *arrays):
+    """``jax.vmap(function)(*arrays)`` over the leading (flight) axis, except that a
+    single flight is passed to `function` directly: a vmapped integration (a while
+    loop with a batched predicate) costs 2.5x even for one member (measured: the
+    forward-mode Jacobian of one B1 flight 0.63 -> 0.25 ms)."""
+    if jax.tree.leaves(arrays)[0].shape[0] == 1:
+        return jax.tree.map(lambda a: a[None], function(*jax.tree.map(lambda a: a[0], arrays)))
+    return jax.vmap(function)(*arrays)
+
+
 def observe_flights(model: Model, integrator: Integrator, coefficients, initial, data: FlightArrays):
-    """All flights at once (vmapped): observed channels ``(F, S, C)``."""
+    """All flights at once (`over_flights`): observed channels ``(F, S, C)``."""
     solve = lambda c, y0, x, k, kn, sp: solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]  # noqa: E731
-    return jax.vmap(solve)(coefficients, initial, data.x, data.constants, data.knots, data.splines)
+    return over_flights(solve, coefficients, initial, data.x, data.constants, data.knots, data.splines)
 
 
 _solve_flight = eqx.filter_jit(solve_flight)

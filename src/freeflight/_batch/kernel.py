@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from .._model import Model
-from .._simulate import FlightArrays, Integrator, blow_up_limit, flight_functions, solve_flight
+from .._simulate import FlightArrays, Integrator, blow_up_limit, flight_functions, over_flights, solve_flight
 
 #: Termination: a flight has converged when, for every unknown, the Gauss-Newton
 #: correction still to come is below ``RTOL * |theta|`` or moves the residuals by
@@ -184,7 +184,7 @@ def _residuals(kernel: Kernel, theta, fixed, slots, data: FlightArrays):
         def solve(c, y0, x, k, kn, sp):
             return solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]
 
-        observed, whole = jax.vmap(solve)(args[0], args[1], flat(data.x), *inputs), jnp.asarray(True)
+        observed, whole = over_flights(solve, args[0], args[1], flat(data.x), *inputs), jnp.asarray(True)
     observed = observed.reshape(data.measured.shape)
     ok = jnp.all(jnp.isfinite(observed), axis=(1, 2, 3))
     r = jnp.where(data.mask > 0, data.measured - observed, 0.0).reshape(b, -1)
