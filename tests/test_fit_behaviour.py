@@ -163,6 +163,36 @@ def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integrati
     assert ranked.values == chosen.values
 
 
+def test_the_compiled_solve_holds_one_copy_of_the_integration():
+    """The candidates are evaluated by the solver's own steps (`_fit._Ranked`), not by
+    a separate evaluation before its loop: each copy of the forward-mode integration
+    in the program costs ~1 s of XLA compilation in a fresh process."""
+    import equinox as eqx
+
+    from freeflight import _fit
+
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
+    candidates = problem.start_candidates()
+    solver = _fit.recording(_fit.floored(_fit.make_solver("levenberg-marquardt", record=True), problem.integrator), 20)
+    arrays = problem.arrays(candidates, np.ones(candidates.shape[1]))
+    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(_fit.Objective(problem.model, problem.integrator), solver, arrays, 20)
+    assert str(jaxpr[0]).count("name=_jacobian_at") == 1
+
+
+@pytest.mark.parametrize("position", [0, 1, 2])
+def test_a_candidate_that_does_not_integrate_is_passed_over_wherever_it_stands(position):
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
+    good = problem.starting_values()
+    bad = problem.starting_values({"C3": -50.0, "C4": 1.0})
+    assert problem.failed_flights(bad)
+    candidates = np.insert(np.array([good, good * 1.3]), position, bad, axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        ranked = ff.solve(problem, candidates, solver="levenberg-marquardt")
+        alone = ff.solve(problem, good, solver="levenberg-marquardt")
+    assert ranked.converged and ranked.values == alone.values and ranked.sd_history == alone.sd_history
+
+
 @pytest.mark.parametrize("flights", [
     pytest.param(lambda: gemini_flights(seed=0), id="four-gemini-flights"),
     pytest.param(lambda: ff.Flights([gemini_flights(seed=1, noise=0.1, first=0.0)[0]]), id="one-flight-0.1-deg"),

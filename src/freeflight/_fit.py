@@ -34,7 +34,7 @@ import numpy as np
 import optimistix as optx
 
 from ._errors import FitError, StartWarning
-from ._problem import Problem, jacobian_in_solve, scaled_residuals
+from ._problem import Problem, scaled_residuals
 from ._result import FitResult, IterationRecord, make_result
 from ._simulate import Integrator
 
@@ -206,13 +206,15 @@ def make_solver(name: str, rtol: float = RTOL, atol: float = ATOL, record: bool 
 
 
 class Objective(eqx.Module):
-    """``(u, arrays) -> (residuals, None)`` for optimistix; model and integrator static."""
+    """``(u, arrays) -> (residuals, (residuals, jacobian))`` for optimistix (the
+    Jacobian with respect to ``u``); model and integrator static."""
 
     model: object = eqx.field(static=True)
     integrator: Integrator = eqx.field(static=True)
 
     def __call__(self, u, arrays):
-        return scaled_residuals(self.model, self.integrator, u, arrays), None
+        residuals, jacobian = scaled_residuals(self.model, self.integrator, u, arrays)
+        return residuals, (residuals, jacobian)
 
 
 def column_scale(jacobian):
@@ -223,40 +225,92 @@ def column_scale(jacobian):
     return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)
 
 
+class _Ranked(optx.AbstractLeastSquaresSolver):
+    """`inner`, first evaluating each of the `candidates` ``(K, p)`` and starting from
+    the one with the smallest sum of squares, the unknowns scaled by its Jacobian.
+
+    Its first K steps are inner steps from each candidate (a fresh inner state, scale
+    1), whose evaluation (the objective's `aux`: residuals and Jacobian) is kept if
+    it is the best so far; step K starts `inner` afresh from the chosen candidate.
+    Every evaluation is the inner step's: the compiled solve holds one copy of the
+    forward-mode integration (a separate evaluation of the candidates was a second
+    copy: 1 s more compilation in a fresh process). Candidates that all fail end the
+    solve after step K-1 (``loss`` stays ``inf``)."""
+
+    inner: optx.AbstractLeastSquaresSolver
+    candidates: jax.Array
+    rtol: float
+    atol: float
+    norm: Callable
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        p = self.candidates.shape[1]
+        fresh = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+        return dict(k=jnp.asarray(0), loss=jnp.asarray(jnp.inf), start=self.candidates[0], scale=jnp.ones(p),
+                    inner=fresh, fresh=fresh)
+
+    def _args(self, args, state):
+        """`args` at the start and scale of this pass: a candidate's, then the chosen."""
+        ranking = state["k"] < self.candidates.shape[0]
+        candidate = self.candidates[jnp.minimum(state["k"], self.candidates.shape[0] - 1)]
+        start = jnp.where(ranking, candidate, state["start"])
+        scale = jnp.where(ranking, 1.0, state["scale"])
+        return eqx.tree_at(lambda a: (a.start, a.scale), args, (start, scale)), ranking
+
+    def step(self, fn, y, args, options, state, tags):
+        k, count = state["k"], self.candidates.shape[0]
+        here, ranking = self._args(args, state)
+        fresh = k <= count
+        inner = jax.tree.map(lambda new, old: jnp.where(fresh, new, old) if eqx.is_array(new) else new,
+                             state["fresh"], state["inner"])
+        y, inner, aux = self.inner.step(fn, jnp.where(fresh, jnp.zeros_like(y), y), here, options, inner, tags)
+        residuals, jacobian = aux
+        loss = 0.5 * jnp.sum(residuals**2)
+        better = ranking & jnp.isfinite(loss) & (loss < state["loss"])
+        state = dict(state, k=k + 1, inner=inner, loss=jnp.where(better, loss, state["loss"]),
+                     start=jnp.where(better, here.start, state["start"]),
+                     scale=jnp.where(better, column_scale(jacobian), state["scale"]))
+        return y, state, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = self.inner.terminate(fn, y, args, options, state["inner"], tags)
+        started = state["k"] > self.candidates.shape[0]
+        failed = (state["k"] == self.candidates.shape[0]) & ~jnp.isfinite(state["loss"])
+        result = optx.RESULTS.where(failed, optx.RESULTS.nonlinear_divergence,
+                                    optx.RESULTS.where(started, result, optx.RESULTS.successful))
+        return (started & done) | failed, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state["inner"], tags, result)
+
+
 @eqx.filter_jit
 def run_solver(objective, solver, arrays, max_steps):
     """One compiled differential-corrections solve.
 
     ``arrays.start`` is one start ``(p,)`` or candidates ``(K, p)``: each candidate's
-    residuals and Jacobian are evaluated (one forward-mode integration each), and the
-    one with the smallest sum of squares starts the corrections, its Jacobian scaling
-    the unknowns. Returns what the result needs: ``(theta, scale, code, steps,
-    start_ok, residuals, jacobian, start, history)``, the Jacobian with respect to
-    theta at the solution, `start` the candidate used.
+    residuals and Jacobian are evaluated (`_Ranked`: the solver's own evaluations),
+    and the one with the smallest sum of squares starts the corrections, its
+    Jacobian scaling the unknowns. `max_steps` counts the corrections only. Returns
+    what the result needs: ``(theta, scale, code, steps, start_ok, residuals,
+    jacobian, start, history)``, the Jacobian with respect to theta at the solution,
+    `start` the candidate used.
     """
-    model, integrator = objective.model, objective.integrator
     candidates = jnp.reshape(arrays.start, (-1, arrays.start.shape[-1]))
-    zeros = jnp.zeros(candidates.shape[1])
-    ones = jnp.ones(candidates.shape[1])
-
-    def at(start):  # one trace with the solver loop's linearisations (`jacobian_in_solve`)
-        return jacobian_in_solve(model, integrator, zeros, eqx.tree_at(lambda a: (a.start, a.scale), arrays,
-                                                                       (start, ones)))
-
-    jacobians, residuals = jax.lax.map(at, candidates)
-    ssr = jnp.sum(residuals**2, axis=1)
-    best = jnp.argmin(jnp.where(jnp.isfinite(ssr), ssr, jnp.inf))
-    start, start_ok = candidates[best], jnp.isfinite(ssr[best])
-    scale = column_scale(jacobians[best])
-    arrays = eqx.tree_at(lambda a: (a.start, a.scale), arrays, (start, scale))
-    solution = optx.least_squares(objective, solver, zeros, arrays, has_aux=True, max_steps=max_steps, throw=False)
-    state, history = solution.state if isinstance(solver, _Recording) else (solution.state, {})
+    count, p = candidates.shape
+    ranked = _Ranked(solver, candidates, solver.rtol, solver.atol, solver.norm)
+    arrays = eqx.tree_at(lambda a: (a.start, a.scale), arrays, (candidates[0], jnp.ones(p)))
+    solution = optx.least_squares(objective, ranked, jnp.zeros(p), arrays, has_aux=True,
+                                  max_steps=max_steps + count, throw=False)
+    outer = solution.state
+    state, history = outer["inner"] if isinstance(solver, _Recording) else (outer["inner"], {})
     # The Jacobian at the last accepted point is in the solver's state already
-    # (materialised by `scaled_residuals`' JVP): no third copy of the integration.
+    # (materialised by `scaled_residuals`' JVP): no second copy of the integration.
+    start, scale = outer["start"], outer["scale"]
     jacobian = state.f_info.jac.as_matrix()
     theta = start + scale * solution.value
-    return (theta, scale, solution.result._value, solution.stats["num_steps"], start_ok, state.f_info.residual,
-            jacobian / scale, start, history)
+    return (theta, scale, solution.result._value, solution.stats["num_steps"] - count, jnp.isfinite(outer["loss"]),
+            state.f_info.residual, jacobian / scale, start, history)
 
 
 def fit(

@@ -97,15 +97,17 @@ def jacobian_in_solve(model, integrator, u, arrays: Arrays):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def scaled_residuals(model, integrator, u, arrays: Arrays):
-    """Residuals as a function of the scaled unknowns ``u`` (theta = start + scale u).
+    """``(r, dr/du)``: residuals as a function of the scaled unknowns ``u`` (theta =
+    start + scale u), and their Jacobian (not differentiated: an output for the
+    solver's `aux`).
 
     Its JVP materialises the forward-mode Jacobian once and multiplies: solvers that
     apply the linearisation several times per step (Levenberg-Marquardt) then replay
-    a matrix product, not the integration.
+    a matrix product, not the integration. Its primal is the JVP's own evaluation,
+    so a linearisation costs one trace and one integration.
     """
-    # The residuals of the Jacobian's evaluation: solvers only ever linearise this
-    # function, and its primal then costs no trace of its own.
-    return jacobian_in_solve(model, integrator, u, arrays)[1]
+    jacobian, residuals = jacobian_in_solve(model, integrator, u, arrays)
+    return residuals, jacobian
 
 
 @scaled_residuals.defjvp
@@ -113,7 +115,7 @@ def _scaled_residuals_jvp(model, integrator, primals, tangents):
     u, arrays = primals
     du, _ = tangents
     jacobian, residuals = jacobian_in_solve(model, integrator, u, arrays)
-    return residuals, jacobian @ du
+    return (residuals, jacobian), (jacobian @ du, jnp.zeros_like(jacobian))
 
 
 @eqx.filter_jit
