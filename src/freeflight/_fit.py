@@ -24,6 +24,7 @@ right one, at one or two more iterations. ``"gauss-newton"`` (plain, undamped),
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 
@@ -34,7 +35,7 @@ import numpy as np
 import optimistix as optx
 
 from ._errors import FitError, StartWarning
-from ._problem import Problem, scaled_residuals
+from ._problem import Known, Problem, scaled_residuals
 from ._result import FitResult, IterationRecord, make_result
 from ._simulate import Integrator
 
@@ -140,9 +141,11 @@ class _Floored(optx.AbstractLeastSquaresSolver):
         return self.inner.postprocess(fn, y, aux, args, options, state, tags, result)
 
 
-def floored(solver, integrator: Integrator) -> _Floored:
-    """`solver` (an optimistix Gauss-Newton solver) ending at the integration's noise."""
-    return _Floored(solver, NOISE_FLOOR * integrator.rtol, solver.rtol, solver.atol, solver.norm)
+def floored(solver, integrator: Integrator | float) -> _Floored:
+    """`solver` (an optimistix Gauss-Newton solver) ending at the noise of `integrator`
+    (or of an integration at that relative tolerance)."""
+    rtol = integrator if isinstance(integrator, float) else integrator.rtol
+    return _Floored(solver, NOISE_FLOOR * rtol, solver.rtol, solver.atol, solver.norm)
 
 
 class DampedGaussNewton(optx.AbstractGaussNewton):
@@ -231,11 +234,12 @@ class _Ranked(optx.AbstractLeastSquaresSolver):
 
     Its first K steps are inner steps from each candidate (a fresh inner state, scale
     1), whose evaluation (the objective's `aux`: residuals and Jacobian) is kept if
-    it is the best so far; step K starts `inner` afresh from the chosen candidate.
-    Every evaluation is the inner step's: the compiled solve holds one copy of the
+    it is the best so far; step K starts `inner` afresh from the chosen candidate,
+    handing it the kept evaluation (`Known`) instead of integrating again. Every
+    integration is an inner step's: the compiled solve holds one copy of the
     forward-mode integration (a separate evaluation of the candidates was a second
-    copy: 1 s more compilation in a fresh process). Candidates that all fail end the
-    solve after step K-1 (``loss`` stays ``inf``)."""
+    copy: ~0.6 s more XLA compilation in a fresh process). Candidates that all fail
+    end the solve after step K-1 (``loss`` stays ``inf``)."""
 
     inner: optx.AbstractLeastSquaresSolver
     candidates: jax.Array
@@ -246,30 +250,30 @@ class _Ranked(optx.AbstractLeastSquaresSolver):
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         p = self.candidates.shape[1]
         fresh = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+        residuals, jacobian = (jnp.zeros(s.shape, s.dtype) for s in aux_struct)
         return dict(k=jnp.asarray(0), loss=jnp.asarray(jnp.inf), start=self.candidates[0], scale=jnp.ones(p),
-                    inner=fresh, fresh=fresh)
-
-    def _args(self, args, state):
-        """`args` at the start and scale of this pass: a candidate's, then the chosen."""
-        ranking = state["k"] < self.candidates.shape[0]
-        candidate = self.candidates[jnp.minimum(state["k"], self.candidates.shape[0] - 1)]
-        start = jnp.where(ranking, candidate, state["start"])
-        scale = jnp.where(ranking, 1.0, state["scale"])
-        return eqx.tree_at(lambda a: (a.start, a.scale), args, (start, scale)), ranking
+                    residuals=residuals, jacobian=jacobian, inner=fresh, fresh=fresh)
 
     def step(self, fn, y, args, options, state, tags):
         k, count = state["k"], self.candidates.shape[0]
-        here, ranking = self._args(args, state)
-        fresh = k <= count
+        ranking, fresh = k < count, k <= count
+        candidate = self.candidates[jnp.minimum(k, count - 1)]
+        here = eqx.tree_at(lambda a: (a.start, a.scale, a.known), args, (
+            jnp.where(ranking, candidate, state["start"]), jnp.where(ranking, 1.0, state["scale"]),
+            Known(k == count, state["residuals"], state["jacobian"])))
         inner = jax.tree.map(lambda new, old: jnp.where(fresh, new, old) if eqx.is_array(new) else new,
                              state["fresh"], state["inner"])
         y, inner, aux = self.inner.step(fn, jnp.where(fresh, jnp.zeros_like(y), y), here, options, inner, tags)
         residuals, jacobian = aux
         loss = 0.5 * jnp.sum(residuals**2)
         better = ranking & jnp.isfinite(loss) & (loss < state["loss"])
-        state = dict(state, k=k + 1, inner=inner, loss=jnp.where(better, loss, state["loss"]),
-                     start=jnp.where(better, here.start, state["start"]),
-                     scale=jnp.where(better, column_scale(jacobian), state["scale"]))
+
+        def keep(new, old):
+            return jnp.where(better, new, old)
+
+        state = dict(state, k=k + 1, inner=inner, loss=keep(loss, state["loss"]), start=keep(here.start, state["start"]),
+                     scale=keep(column_scale(jacobian), state["scale"]), residuals=keep(residuals, state["residuals"]),
+                     jacobian=keep(jacobian, state["jacobian"]))
         return y, state, aux
 
     def terminate(self, fn, y, args, options, state, tags):
@@ -299,7 +303,9 @@ def run_solver(objective, solver, arrays, max_steps):
     candidates = jnp.reshape(arrays.start, (-1, arrays.start.shape[-1]))
     count, p = candidates.shape
     ranked = _Ranked(solver, candidates, solver.rtol, solver.atol, solver.norm)
-    arrays = eqx.tree_at(lambda a: (a.start, a.scale), arrays, (candidates[0], jnp.ones(p)))
+    n = arrays.data.mask.size
+    arrays = dataclasses.replace(arrays, start=candidates[0], scale=jnp.ones(p),
+                                 known=Known(jnp.asarray(False), jnp.zeros(n), jnp.zeros((n, p))))
     solution = optx.least_squares(objective, ranked, jnp.zeros(p), arrays, has_aux=True,
                                   max_steps=max_steps + count, throw=False)
     outer = solution.state
@@ -400,6 +406,17 @@ def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResu
     return dataclasses.replace(again, message=f"{note}; {again.message}", warnings=(note, *again.warnings))
 
 
+def _recorded(name: str, integrator: Integrator, max_iterations: int) -> _Recording:
+    """The solver `name`, ending at `integrator`'s noise and keeping its history:
+    built once per setting (constructing it took ~0.2 ms of a 5 ms fit)."""
+    return _recorded_at(name, integrator.rtol, max_iterations)
+
+
+@functools.lru_cache(maxsize=64)
+def _recorded_at(name, rtol, max_iterations):
+    return recording(floored(make_solver(name, record=True), rtol), max_iterations)
+
+
 def solve(
     problem: Problem,
     start: np.ndarray,
@@ -417,10 +434,7 @@ def solve(
     attempts = ["levenberg-marquardt", "damped-gauss-newton"] if solver == "auto" else [solver]
     notes = []
     for attempt in attempts:
-        if isinstance(attempt, str):
-            chosen = recording(floored(make_solver(attempt, record=True), problem.integrator), max_iterations)
-        else:
-            chosen = attempt
+        chosen = _recorded(attempt, problem.integrator, max_iterations) if isinstance(attempt, str) else attempt
         label = attempt if isinstance(attempt, str) else type(attempt).__name__
         *outputs, log = run_solver(objective, chosen, arrays, max_iterations)
         theta, scale, code, steps, start_ok, residuals, jacobian, start = (np.asarray(o) for o in outputs)

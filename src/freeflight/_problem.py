@@ -28,6 +28,15 @@ from ._simulate import FlightArrays, Integrator, observe_flights, over_flights, 
 from ._start import default_start
 
 
+class Known(eqx.Module):
+    """An evaluation already made at theta = `Arrays.start` (u = 0), which
+    `jacobian_in_solve` returns instead of integrating again when `use` is true."""
+
+    use: jax.Array  # () bool
+    residuals: jax.Array  # (n,)
+    jacobian: jax.Array  # (n, p) with respect to theta
+
+
 class Arrays(eqx.Module):
     """Everything the compiled residual function reads, as arrays."""
 
@@ -37,6 +46,7 @@ class Arrays(eqx.Module):
     coefficient_slots: jax.Array  # (F, n_coef) int
     initial_slots: jax.Array  # (F, n_states) int
     data: FlightArrays
+    known: Known | None = None  # set by the compiled solve (`_fit._Ranked`)
 
 
 def _observed(model, integrator, theta, arrays: Arrays):
@@ -90,9 +100,17 @@ def jacobian_in_solve(model, integrator, u, arrays: Arrays):
     """`_jacobian_at`, traced under the empty abstract mesh that optimistix evaluates
     its closure-converted objective under: every call inside one compiled solve (the
     start's, the objective's primal and its JVP) then reuses one trace of the
-    forward-mode integration (a call outside that context is traced again, ~1 s)."""
+    forward-mode integration (a call outside that context is traced again, ~1 s).
+
+    With ``arrays.known`` in use, its evaluation (which the caller guarantees to be
+    at u = 0) is returned, scaled, without integrating."""
     with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
-        return _jacobian_at(model, integrator, u, arrays)
+        known = arrays.known
+        if known is None:
+            return _jacobian_at(model, integrator, u, arrays)
+        arrays = dataclasses.replace(arrays, known=None)
+        return jax.lax.cond(known.use, lambda: (known.jacobian * arrays.scale, known.residuals),
+                            lambda: _jacobian_at(model, integrator, u, arrays))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
