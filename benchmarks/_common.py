@@ -67,17 +67,26 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def timed(function, repeats: int = 3, budget_s: float = 20.0):
-    """``(result, median wall s, median CPU s)`` of `repeats` calls (fewer once
-    `budget_s` seconds are spent: a 40 s SciPy fit is timed once)."""
+def sampled(function, repeats: int = 3, budget_s: float = 20.0, min_time_s: float = 1.0, max_repeats: int = 200):
+    """``(result, wall s, CPU s)`` of at least `repeats` calls (lists), more (up to
+    `max_repeats`) until `min_time_s` seconds are spent, so that a fit of a few
+    milliseconds is sampled ~100 times on this noisy shared machine; fewer than
+    `repeats` once `budget_s` seconds are spent (a 40 s SciPy fit is timed once)."""
     walls, cpus, result = [], [], None
-    for _ in range(repeats):
+    while len(walls) < max_repeats:
         wall, cpu = time.perf_counter(), time.process_time()
         result = function()
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
-        if sum(walls) > budget_s:
+        spent = sum(walls)
+        if spent > budget_s or (len(walls) >= repeats and spent >= min_time_s):
             break
+    return result, walls, cpus
+
+
+def timed(function, repeats: int = 3, **options):
+    """``(result, median wall s, median CPU s)`` of `sampled` calls."""
+    result, walls, cpus = sampled(function, repeats, **options)
     return result, statistics.median(walls), statistics.median(cpus)
 
 

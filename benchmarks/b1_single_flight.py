@@ -8,13 +8,15 @@ stations over 200 ft, 0.1 deg noise), every tool starting from the same values:
 - 4 unknowns, initial state known (what aeroid can fit), 20% off: all of them,
   aeroid with its finite-difference and its JAX path.
 
-Reported: time per fit after compilation (median), compile time (first call minus
-a later one), coefficients, sd, and the largest relative distance of C1..C4 from the
-exact least-squares minimum (freeflight at integration tolerance 1e-12). Then a
-fresh process's import + compile + first fit, without and with the persistent
-compilation cache (`freeflight.enable_compilation_cache`).
+Reported: time per fit after compilation (median of at least 3 calls and 1 s of
+them; `fit` with the default solver sampled before and after the peers of its
+case), compile time (first call minus a later one), coefficients, sd, and the
+largest relative distance of C1..C4 from the exact least-squares minimum
+(freeflight at integration tolerance 1e-12). Then a fresh process's import +
+compile + first fit, without and with the persistent compilation cache
+(`freeflight.enable_compilation_cache`): the median of three rounds.
 
-Usage: ``python benchmarks/b1_single_flight.py [--repeats 3] [--quick]``
+Usage: ``python benchmarks/b1_single_flight.py [--repeats 3] [--quick] [--fresh-rounds 3]``
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -82,6 +85,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="one timed repeat of the slow peers")
+    parser.add_argument("--fresh-rounds", type=int, default=3, help="fresh processes per row (median reported)")
     args = parser.parse_args(argv)
     slow_repeats = 1 if args.quick else args.repeats
     warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
@@ -110,15 +114,24 @@ def main(argv=None):
         # freeflight: `fit` (data checks, starting-value heuristics, solve, result)
         # with its default solver and with Levenberg-Marquardt; the compiled solve
         # alone (`solve` from a built Problem); `fit_batch` of this one flight.
+        # `fit` with the default solver is timed before and after the peers, and its
+        # row is the median of both (the machine is shared: its speed drifts over
+        # the minutes a case takes).
         guess = free_part(start, fix)
+        headline = {}
         for solver in ("auto", "levenberg-marquardt"):
             began = time.perf_counter()
             ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver)
             first = time.perf_counter() - began
-            result, wall, cpu = C.timed(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver),
-                                        args.repeats)
+            result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver),
+                                            args.repeats)
+            wall = statistics.median(walls)
+            if solver == "auto":
+                headline = dict(result=result, walls=walls, cpus=cpus, compile_s=max(first - wall, 0.0))
+                continue
             record(f"freeflight fit ({solver})", unknowns, label, freeflight_values(result, flight), result.sd, wall,
-                   cpu, max(first - wall, 0.0), exact, f"forward mode; {result.solver}, {result.status}")
+                   statistics.median(cpus), max(first - wall, 0.0), exact, f"forward mode; {result.solver}, "
+                   f"{result.status}")
         built = ff.Problem.build(ff.models.get(MODEL), flight, fix=fix)
         theta0 = built.starting_values(guess)
         result, wall, cpu = C.timed(lambda: ff.solve(built, theta0, solver="levenberg-marquardt"), args.repeats)
@@ -142,6 +155,11 @@ def main(argv=None):
         out, wall, cpu = C.timed(lambda: peers.lmfit_fit([flight], start, known_ic), slow_repeats)
         record("lmfit leastsq", unknowns, label, out["values"], out["sd"], wall, cpu, 0.0, exact,
                f"finite differences, {out['evaluations']} residual evaluations, success={out['converged']}")
+        result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix), args.repeats)
+        walls, cpus = headline["walls"] + walls, headline["cpus"] + cpus
+        record("freeflight fit (auto)", unknowns, label, freeflight_values(result, flight), result.sd,
+               statistics.median(walls), statistics.median(cpus), headline["compile_s"], exact,
+               f"forward mode; {result.solver}, {result.status}; timed before and after the peers")
 
     start = starts["20% off"]
     for gradient in ("fd", "jax"):
@@ -162,17 +180,27 @@ def main(argv=None):
         ff.write_flights(ff.Flights([flight]), csv)
         fresh = []
         for call in ("fit", "fit_batch"):
-            cache = os.path.join(folder, f"cache-{call}")
-            for label, folder_used in (("no cache", None), ("cache, first process", cache),
-                                       ("cache, second process", cache)):
-                fresh.append({"process": label, **fresh_process(csv, folder_used, call)})
+            # Three rounds, each with a new cache folder; each row is the median
+            # round (by total time), with the range of the totals.
+            runs = {"no cache": [], "cache, first process": [], "cache, second process": []}
+            for round_ in range(args.fresh_rounds):
+                cache = os.path.join(folder, f"cache-{call}-{round_}")
+                for label, folder_used in (("no cache", None), ("cache, first process", cache),
+                                           ("cache, second process", cache)):
+                    runs[label].append(fresh_process(csv, folder_used, call))
+            for label, measured in runs.items():
+                measured = sorted(measured, key=lambda m: m["total_s"])
+                fresh.append({"process": label, **measured[len(measured) // 2],
+                              "total_min_s": measured[0]["total_s"], "total_max_s": measured[-1]["total_s"],
+                              "rounds": measured})
 
     columns = ["tool", "unknowns", "start", "s_per_fit", "speedup_vs_scipy", "compile_s", "sd_deg", "max_rel_from_minimum",
                "C1", "C2", "C3", "C4"]
     print(C.table(rows, columns, "B1: one flight, Eq. 2"))
     print()
-    print(C.table(fresh, ["call", "process", "import_s", "first_fit_s", "total_s"],
-                  "B1: fresh process, import + compile + first fit (default starting values)"))
+    print(C.table(fresh, ["call", "process", "import_s", "first_fit_s", "total_s", "total_min_s", "total_max_s"],
+                  f"B1: fresh process, import + compile + first fit (default starting values), median of "
+                  f"{args.fresh_rounds}"))
     path = C.write("b1_single_flight", {"rows": rows, "fresh_process": fresh, "exact_minimum_6": exact6,
                                        "exact_minimum_4": exact4, "starts": starts, "truth": truth,
                                        "repeats": args.repeats, "slow_repeats": slow_repeats})
