@@ -173,9 +173,10 @@ def test_the_compiled_solve_holds_one_copy_of_the_integration():
 
     problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
     candidates = problem.start_candidates()
-    solver = _fit.recording(_fit.floored(_fit.make_solver("levenberg-marquardt", record=True), problem.integrator), 20)
+    solver = _fit._recorded("levenberg-marquardt", problem.integrator.rtol, 20)
     arrays = problem.arrays(candidates, np.ones(candidates.shape[1]))
-    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(_fit.Objective(problem.model, problem.integrator), solver, arrays, 20)
+    objective = _fit.Objective(problem.model, problem.integrator)
+    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(objective, solver, arrays, 20)
     assert str(jaxpr[0]).count("name=_jacobian_at") == 1
 
 
@@ -206,7 +207,7 @@ def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_noise(flights)
 
     problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights())
     candidates = problem.start_candidates()
-    solver = _fit.recording(_fit.floored(_fit.make_solver("levenberg-marquardt", record=True), problem.integrator), 100)
+    solver = _fit._recorded("levenberg-marquardt", problem.integrator.rtol, 100)
     *outputs, log = _fit.run_solver(_fit.Objective(problem.model, problem.integrator), solver,
                                     problem.arrays(candidates, np.ones(candidates.shape[1])), 100)
     steps, accepted = int(log["count"]), np.asarray(log["accepted"])[: int(log["count"])]

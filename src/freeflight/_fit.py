@@ -141,10 +141,9 @@ class _Floored(optx.AbstractLeastSquaresSolver):
         return self.inner.postprocess(fn, y, aux, args, options, state, tags, result)
 
 
-def floored(solver, integrator: Integrator | float) -> _Floored:
-    """`solver` (an optimistix Gauss-Newton solver) ending at the noise of `integrator`
-    (or of an integration at that relative tolerance)."""
-    rtol = integrator if isinstance(integrator, float) else integrator.rtol
+def floored(solver, rtol: float) -> _Floored:
+    """`solver` (an optimistix Gauss-Newton solver) ending at the noise of an
+    integration at relative tolerance `rtol` (`Integrator.rtol`)."""
     return _Floored(solver, NOISE_FLOOR * rtol, solver.rtol, solver.atol, solver.norm)
 
 
@@ -238,8 +237,8 @@ class _Ranked(optx.AbstractLeastSquaresSolver):
     handing it the kept evaluation (`Known`) instead of integrating again. Every
     integration is an inner step's: the compiled solve holds one copy of the
     forward-mode integration (a separate evaluation of the candidates was a second
-    copy: ~0.6 s more XLA compilation in a fresh process). Candidates that all fail
-    end the solve after step K-1 (``loss`` stays ``inf``)."""
+    copy: ~0.6 s more XLA compilation in a fresh process). If every candidate fails
+    (``loss`` stays ``inf``), the solve ends after the K candidate steps."""
 
     inner: optx.AbstractLeastSquaresSolver
     candidates: jax.Array
@@ -271,9 +270,9 @@ class _Ranked(optx.AbstractLeastSquaresSolver):
         def keep(new, old):
             return jnp.where(better, new, old)
 
-        state = dict(state, k=k + 1, inner=inner, loss=keep(loss, state["loss"]), start=keep(here.start, state["start"]),
-                     scale=keep(column_scale(jacobian), state["scale"]), residuals=keep(residuals, state["residuals"]),
-                     jacobian=keep(jacobian, state["jacobian"]))
+        state = dict(state, k=k + 1, inner=inner, loss=keep(loss, state["loss"]),
+                     start=keep(here.start, state["start"]), scale=keep(column_scale(jacobian), state["scale"]),
+                     residuals=keep(residuals, state["residuals"]), jacobian=keep(jacobian, state["jacobian"]))
         return y, state, aux
 
     def terminate(self, fn, y, args, options, state, tags):
@@ -406,14 +405,10 @@ def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResu
     return dataclasses.replace(again, message=f"{note}; {again.message}", warnings=(note, *again.warnings))
 
 
-def _recorded(name: str, integrator: Integrator, max_iterations: int) -> _Recording:
-    """The solver `name`, ending at `integrator`'s noise and keeping its history:
-    built once per setting (constructing it took ~0.2 ms of a 5 ms fit)."""
-    return _recorded_at(name, integrator.rtol, max_iterations)
-
-
 @functools.lru_cache(maxsize=64)
-def _recorded_at(name, rtol, max_iterations):
+def _recorded(name: str, rtol: float, max_iterations: int) -> _Recording:
+    """The solver `name`, ending at the noise of an integration at `rtol` and keeping
+    its history: built once per setting (constructing it took ~0.2 ms of a 5 ms fit)."""
     return recording(floored(make_solver(name, record=True), rtol), max_iterations)
 
 
@@ -434,7 +429,7 @@ def solve(
     attempts = ["levenberg-marquardt", "damped-gauss-newton"] if solver == "auto" else [solver]
     notes = []
     for attempt in attempts:
-        chosen = _recorded(attempt, problem.integrator, max_iterations) if isinstance(attempt, str) else attempt
+        chosen = _recorded(attempt, problem.integrator.rtol, max_iterations) if isinstance(attempt, str) else attempt
         label = attempt if isinstance(attempt, str) else type(attempt).__name__
         *outputs, log = run_solver(objective, chosen, arrays, max_iterations)
         theta, scale, code, steps, start_ok, residuals, jacobian, start = (np.asarray(o) for o in outputs)
