@@ -21,10 +21,17 @@ sys.exit(0 if any(d.platform == "gpu" for d in jax.devices()) else 1)
 PY
 }
 
+# freeflight is pure Python: where its dependencies are installed (a GPU image with
+# jax, diffrax, optimistix, equinox, lineax, numpy, pandas, matplotlib, threadpoolctl),
+# the source folder is enough, and no network is needed; otherwise pip installs it.
 if ! "$PY" -c "import freeflight" 2>/dev/null; then
-  echo "installing freeflight (editable) with the benchmark extra"
-  "$PY" -m pip install --quiet -e ".[bench]" || "$PY" -m pip install --quiet -e .
+  export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 fi
+if ! "$PY" -c "import freeflight" 2>/dev/null; then
+  echo "installing freeflight (editable) and its dependencies"
+  "$PY" -m pip install --quiet -e . || { echo "cannot import or install freeflight" >&2; exit 1; }
+fi
+"$PY" -c "import freeflight, jax; print('freeflight from', freeflight.__file__, '| jax', jax.__version__)"
 
 if [ -z "$DRY" ]; then
   if ! has_gpu; then
