@@ -24,6 +24,7 @@
 
 from __future__ import annotations
 
+import functools
 
 import numpy as np
 
@@ -171,9 +172,10 @@ def pitch_cubic_start(model, flights, fixed):
     = 0, as the paper's Appendix recommends when the nonlinearities are modest); the
     fitter starts from whichever simulates closer to the data.
     """
-    makers = [lambda: _eq_a2(model, flights, fixed)]
+    system = functools.cache(lambda: _a2_system(flights))  # the integrals serve both variants
+    makers = [lambda: _eq_a2(model, flights, fixed, system())]
     if not {"C2", "C4"} <= set(fixed):
-        makers.append(lambda: _eq_a2(model, flights, {**fixed, "C2": 0.0, "C4": 0.0}))
+        makers.append(lambda: _eq_a2(model, flights, {**fixed, "C2": 0.0, "C4": 0.0}, system()))
     estimate = oscillation_estimate(flights, "alpha")
     if estimate is not None:
         makers.append(lambda: _linear_oscillation(estimate["shared"], fixed))
@@ -239,25 +241,34 @@ def _quasi_linear(model, per_flight, fixed, flights):
     return {k: v for k, v in start.items() if k not in fixed}
 
 
-def _eq_a2(model, flights, fixed):
+def _a2_system(flights):
+    """``[(f, flight, x, alpha, columns)]``: the measured angles and Eq. A2 integral
+    columns (`a2_columns`) of every flight `f` with at least 3 measured angles."""
+    system = []
+    for f, flight in enumerate(flights):
+        x, alpha = _measured(flight, "alpha")
+        if len(x) >= 3:
+            system.append((f, flight, x, alpha, {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}))
+    return system
+
+
+def _eq_a2(model, flights, fixed, system=None):
+    """Eq. A2's linear least squares: C1..C4 not in `fixed` shared by `flights`, with
+    per-flight alpha(x1) and K, carried back to x = 0 (`system`: `_a2_system` of
+    `flights`, if already computed)."""
     coefficients = ("C1", "C2", "C3", "C4")
     free = [c for c in coefficients if c not in fixed]
     rows, rhs, blocks = [], [], []
-    for f, flight in enumerate(flights):
-        x, alpha = _measured(flight, "alpha")
-        if len(x) < 3:
-            continue
-        columns = {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}
+    for f, flight, x, alpha, columns in _a2_system(flights) if system is None else system:
         known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
-        for i in range(len(x)):
-            local = np.zeros(2 * len(flights))
-            local[2 * f], local[2 * f + 1] = 1.0, x[i] - x[0]
-            rows.append(np.concatenate([local, [columns[c][i] for c in free]]))
-            rhs.append(alpha[i] - known[i])
+        local = np.zeros((len(x), 2 * len(flights)))
+        local[:, 2 * f], local[:, 2 * f + 1] = 1.0, x - x[0]
+        rows.append(np.column_stack([local] + [columns[c] for c in free]))
+        rhs.append(alpha - known)
         blocks.append((f, flight, x[0]))
     if not rows:
         return {}
-    solution, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
+    solution, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
     values = {c: fixed.get(c, 0.0) for c in coefficients}
     values.update(zip(free, solution[2 * len(flights):]))
     if not values["C3"] > 0:  # not oscillatory: no useful estimate
