@@ -99,8 +99,9 @@ def _jacobian_at(model, integrator, u, arrays: Arrays):
 def jacobian_in_solve(model, integrator, u, arrays: Arrays):
     """`_jacobian_at`, traced under the empty abstract mesh that optimistix evaluates
     its closure-converted objective under: every call inside one compiled solve (the
-    start's, the objective's primal and its JVP) then reuses one trace of the
-    forward-mode integration (a call outside that context is traced again, ~1 s).
+    objective's primal, which optimistix traces for its shapes, and its JVP) then
+    reuses one trace of the forward-mode integration (a call outside that context
+    is traced again, ~1 s).
 
     With ``arrays.known`` in use, its evaluation (which the caller guarantees to be
     at u = 0) is returned, scaled, without integrating."""

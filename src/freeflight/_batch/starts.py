@@ -16,7 +16,7 @@ from .plan import _Plan
 
 def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
     """The candidate starts ``(K, p)`` that `freeflight.fit` would choose among for
-    this one flight (`Problem.start_candidates`; ranked by the caller)."""
+    this one flight (`Problem.start_candidates`; ranked inside the batch solve)."""
     fix = {b: float(v) for b, v in zip(plan.fixed_bases, fixed_row)}
     free = [b for b in plan.free_bases if b in plan.model.held]
     with warnings.catch_warnings():
