@@ -103,7 +103,7 @@ def test_absurd_guess_fails_alone_and_chunking_changes_nothing(batch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         chunked = ff.fit_batch("pitch-cubic", BATCH, guess={"C3[shot2]": -5.0}, chunk_size=4, rescue=False)
-    assert chunked.info["chunks"] == 2
+    assert chunked.info["chunk_size"] == 4  # four slots: seven flights queue through them
     assert chunked["shot2"].status == "start-failed" and not chunked["shot2"].converged
     assert np.all(np.isnan(chunked.values[2])) and np.all(np.isnan(chunked.stderr[2]))
     others = [i for i in range(len(GOOD)) if i != 2]
@@ -121,26 +121,27 @@ def test_a_failing_guess_is_rescued_from_the_data_based_start(batch, singles):
     close(rescued["shot2"].values, singles["shot2"], "shot2")
 
 
-def test_progress_is_reported_per_chunk():
+def test_progress_is_reported_as_the_queue_advances():
+    """Every window of the queue reports (a quarter of the slots: one flight here)."""
     calls = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = ff.fit_batch("pitch-cubic", BATCH, chunk_size=4, rescue=False, progress=lambda d, n: calls.append((d, n)))
-    assert calls == [(0, 7), (4, 7), (7, 7)]
+    assert calls[0] == (0, 7) and calls[-1] == (7, 7) and len(calls) >= 4
+    assert all(n == 7 for _, n in calls) and [d for d, _ in calls] == sorted(d for d, _ in calls)
     assert len(result) == 7
 
 
-#: Two devices x 64 flights: blocks as large as the default chunk, where batched
-#: LAPACK calls on two devices at once once deadlocked (`solver._steps`).
+#: Two devices x 64 flights: each device's queue fills its 64 slots (where batched
+#: LAPACK calls on two devices at once once deadlocked).
 SHARDED = pitch_flights(count=128, seed=5)
 
 
 def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
     """A fresh process with two CPU devices (`use_cpu_cores`, before JAX starts),
-    each fitting a full block of 64 flights side by side, gives what one device
-    gives for the same blocks. (In other company a flight's results differ at the
-    integration's noise, `AGREE`; a start near the edge of its basin may even
-    converge in one company and not in another.)"""
+    each running a queue of 64 flights side by side, gives what one device gives:
+    the same statuses, values equal to within the integration's noise (`AGREE`: a
+    flight's company in the slots, which shares its step sequence, differs)."""
     data = tmp_path / "flights.csv"
     ff.write_flights(ff.Flights(SHARDED), data)
     script = textwrap.dedent(f"""
@@ -162,11 +163,11 @@ def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
     assert out["devices"] == 2
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        # One device, chunks of 64: the same blocks of flights in the same company.
         one = ff.fit_batch("pitch-cubic", SHARDED, chunk_size=64, rescue=False)
     assert out["status"] == list(one.status)
     assert one.converged.mean() > 0.95
-    np.testing.assert_allclose(np.array(out["values"]), one.best, rtol=1e-9, atol=0)  # rounding
+    ok = one.converged
+    assert np.all(np.abs(np.array(out["values"])[ok] - one.values[ok]) <= AGREE * one.stderr[ok])
 
 
 def test_use_cpu_cores_after_jax_started_names_the_problem():

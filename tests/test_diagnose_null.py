@@ -99,23 +99,19 @@ def test_no_extensions_means_no_candidates():
 
 
 def test_an_unconverged_base_fit_accepts_nothing_and_says_so(monkeypatch):
-    """A base fit that does not converge (forced here: every solve of the given model
+    """A base fit that does not converge (forced here: the fit of the given model
     reports the iteration budget spent) is no ground for extensions: no candidate is
     tried, the final fit is the base, and the notes say why."""
     import dataclasses
 
     from freeflight._diagnose import search
 
-    solve = search.refit_many
+    fit = search.fit
 
-    def budget_spent(jobs, **options):
-        if options.get("solvers") == ("levenberg-marquardt",):  # the last resort: spent too (and not compiled)
-            return [search.Refit(None, error="iteration budget spent") for _ in jobs]
-        refits = solve(jobs, **options)
-        return [dataclasses.replace(r, result=dataclasses.replace(r.result, converged=False, status="max-iterations"))
-                for r in refits]
+    def budget_spent(*args, **options):
+        return dataclasses.replace(fit(*args, **options), converged=False, status="max-iterations")
 
-    monkeypatch.setattr(search, "refit_many", budget_spent)
+    monkeypatch.setattr(search, "fit", budget_spent)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
         diagnosis = ff.diagnose("pitch-cubic", three_flights(0, overrides={"run582": {"C3": 0.8 * GEMINI["C3"]}}))

@@ -121,21 +121,26 @@ def test_result_never_carries_nan_and_serialises():
     assert "C3" in result.summary()
 
 
+def _window_jaxpr(problem, candidates, max_steps=20):
+    """The jaxpr of the compiled corrections that `fit` runs for `problem`."""
+    import equinox as eqx
+
+    from freeflight import _corrections, _fit
+
+    corrections = _fit.corrections(problem, "levenberg-marquardt", max_steps)
+    window = _corrections.stack([problem.member(candidates)])
+    slots = _corrections._idle_slots(corrections, window)
+    return str(eqx.filter_make_jaxpr(lambda *a: _corrections._run_window(corrections, *a))(
+        slots, window, np.array([0]), np.asarray(1), np.asarray(True))[0])
+
+
 def test_the_compiled_solve_keeps_its_log_without_a_host_callback():
     """A program with a host callback is never stored by JAX's persistent compilation
     cache; the iteration log lives in the loop's state instead. (equinox's runtime
     checks are callbacks too: `enable_compilation_cache` turns them into NaNs.)"""
-    import equinox as eqx
-
-    from freeflight import _fit
-
     flights = decay_flights()
     problem = ff.Problem.build(DECAY, flights)
-    start = problem.starting_values({"k": 1e-3})
-    arrays = problem.arrays(start, np.ones_like(start))
-    solver = _fit.recording(_fit.make_solver("levenberg-marquardt", record=True), 20)
-    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(_fit.Objective(DECAY, problem.integrator), solver, arrays, 20)[0]
-    assert "debug_callback" not in str(jaxpr)
+    assert "debug_callback" not in _window_jaxpr(problem, problem.starting_values({"k": 1e-3})[None])
     result = ff.fit(DECAY, flights, guess={"k": 1e-3})
     assert result.converged and len(result.log) >= 2 and result.sd_history[-1] < result.sd_history[0]
 
@@ -144,40 +149,33 @@ def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integrati
     """`solve` given every candidate start picks the one `starting_values` picks (the
     smallest sum of squares), and tracing it runs the forward-mode integration's
     Python once (each trace costs ~1 s of a fresh process's first fit)."""
-    from freeflight import _fit, _problem
+    from freeflight import _evaluate
 
     flights = gemini_flights(seed=2)
     unique = ff.Integrator(rtol=1.2345e-6, atol=1.2345e-6)  # nothing traced with it yet
     problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights, integrator=unique)
     candidates = problem.start_candidates()
     assert len(candidates) >= 2
+    best = problem.starting_values()  # ranked on the host (an integration without tangents)
     traced = []
-    original = _problem.solve_flight
-    monkeypatch.setattr(_problem, "solve_flight", lambda *args: (traced.append(1), original(*args))[1])
+    original = _evaluate.solve_flight
+    monkeypatch.setattr(_evaluate, "solve_flight", lambda *args: (traced.append(1), original(*args))[1])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
         ranked = ff.solve(problem, candidates, solver="levenberg-marquardt")
-        chosen = ff.solve(problem, problem.starting_values(), solver="levenberg-marquardt")
+        chosen = ff.solve(problem, best, solver="levenberg-marquardt")
     assert len(traced) == 1
     assert ranked.sd_history == chosen.sd_history
     assert ranked.values == chosen.values
 
 
 def test_the_compiled_solve_holds_one_copy_of_the_integration():
-    """The candidates are evaluated by the solver's own steps (`_fit._Ranked`), not by
-    a separate evaluation before its loop: each copy of the forward-mode integration
-    in the program costs ~1 s of XLA compilation in a fresh process."""
-    import equinox as eqx
-
-    from freeflight import _fit
-
+    """Candidates, corrections and the final evaluation are all the solver's own
+    steps (one evaluation site in the loop): each copy of the forward-mode
+    integration in the program costs ~1 s of XLA compilation in a fresh process."""
     problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=0))
-    candidates = problem.start_candidates()
-    solver = _fit._recorded("levenberg-marquardt", problem.integrator.rtol, 20)
-    arrays = problem.arrays(candidates, np.ones(candidates.shape[1]))
-    objective = _fit.Objective(problem.model, problem.integrator)
-    jaxpr = eqx.filter_make_jaxpr(_fit.run_solver)(objective, solver, arrays, 20)
-    assert str(jaxpr[0]).count("name=_jacobian_at") == 1
+    jaxpr = _window_jaxpr(problem, problem.start_candidates())
+    assert jaxpr.count("name=_members") == 1
 
 
 @pytest.mark.parametrize("position", [0, 1, 2])
@@ -200,22 +198,17 @@ def test_a_candidate_that_does_not_integrate_is_passed_over_wherever_it_stands(p
 ])
 def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_noise(flights):
     """At the minimum the next correction's outcome is rounding or integration noise:
-    `_fit.TrustRegion` accepts a negligible one and `_fit.NOISE_FLOOR` ends the fit
+    `policy.TrustRegion` accepts a negligible one and `policy.NOISE_FLOOR` ends the fit
     once a correction would gain less than the noise (optimistix's own tests rejected
     14-15 such steps in a row on these flights, each an integration)."""
-    from freeflight import _fit
-
-    problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights())
-    candidates = problem.start_candidates()
-    solver = _fit._recorded("levenberg-marquardt", problem.integrator.rtol, 100)
-    *outputs, log = _fit.run_solver(_fit.Objective(problem.model, problem.integrator), solver,
-                                    problem.arrays(candidates, np.ones(candidates.shape[1])), 100)
-    steps, accepted = int(log["count"]), np.asarray(log["accepted"])[: int(log["count"])]
-    assert int(outputs[2]) == 0  # converged
-    assert steps - (accepted[-1] + 1) <= 3, accepted  # at most three rejected trial points in all
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        result = ff.fit("pitch-cubic", flights(), solver="levenberg-marquardt")
+    assert result.converged
+    assert result.steps - result.iterations <= 3, (result.steps, result.iterations)  # rejected trial points
     # ... and at the minimum: the Gauss-Newton correction left is below 1e-2 standard errors.
-    jacobian, residuals = np.asarray(outputs[6]), np.asarray(outputs[5])
+    jacobian, residuals = np.asarray(result.jacobian), result.residual_vector
     correction = np.linalg.lstsq(jacobian, -residuals, rcond=None)[0]
-    sigma2 = np.sum(residuals**2) / (residuals.size - jacobian.shape[1])
+    sigma2 = np.sum(residuals**2) / (result.n_observations - jacobian.shape[1])
     stderr = np.sqrt(np.diag(np.linalg.inv(jacobian.T @ jacobian)) * sigma2)
     assert np.all(np.abs(correction) <= 1e-2 * stderr)

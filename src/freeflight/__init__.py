@@ -10,7 +10,11 @@ The path of the data: `read_flights` (data) -> `Model` (model) -> `simulate` ->
 `jacobian` (sensitivities) -> `fit` -> `diagnose` -> report / CLI.
 """
 
-import jax as _jax
+from ._cpu import quiet_scheduler as _quiet_scheduler
+
+_quiet_scheduler()  # before JAX starts its CPU backend: see freeflight._cpu
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)  # fits run in float64
 
@@ -31,7 +35,7 @@ from ._errors import (  # noqa: E402
 )
 from ._fit import fit as fit, solve as solve  # noqa: E402
 from ._batch import BatchResult as BatchResult, enable_compilation_cache as enable_compilation_cache, fit_batch as fit_batch  # noqa: E402
-from ._batch import use_cpu_cores as use_cpu_cores  # noqa: E402
+from ._cpu import use_cpu_cores as use_cpu_cores  # noqa: E402
 from ._model import Model as Model  # noqa: E402
 from ._parameters import Layout as Layout  # noqa: E402
 from ._problem import Problem as Problem  # noqa: E402

@@ -1,152 +1,33 @@
 """`Problem`: a model, its flights and the layout of the unknowns, ready to solve.
 
-A problem owns the one compiled residual function of a fit::
+A problem is one *member* of the differential corrections (`freeflight._corrections`):
+its residual function::
 
-    r(theta) = measured - observed(theta)      (degrees, every flight, channel, station)
+    r(theta) = measured - observed(theta)      (channel units, every flight, station, channel)
 
 with zeros where nothing was measured, and its Jacobian by forward-mode
-differentiation through the integrator (the paper's parametric differentiation).
+differentiation through the integrator (the paper's parametric differentiation;
+`freeflight._evaluate`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import warnings
 from collections.abc import Iterable, Mapping
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _evaluate
+from . import _policy as policy
 from ._data import Flights, as_flights
 from ._errors import DataError, ParameterError, UnitsWarning
+from ._evaluate import Evaluation, Member
 from ._model import Model
 from ._parameters import Layout, split_name
-from ._simulate import FlightArrays, Integrator, observe_flights, over_flights, solve_flight, stack_flights
+from ._simulate import FlightArrays, Integrator, stack_flights
 from ._start import default_start
-
-
-class Known(eqx.Module):
-    """An evaluation already made at theta = `Arrays.start` (u = 0), which
-    `jacobian_in_solve` returns instead of integrating again when `use` is true."""
-
-    use: jax.Array  # () bool
-    residuals: jax.Array  # (n,)
-    jacobian: jax.Array  # (n, p) with respect to theta
-
-
-class Arrays(eqx.Module):
-    """Everything the compiled residual function reads, as arrays."""
-
-    start: jax.Array  # (p,) theta where u = 0; `run_solver` also takes (K, p) candidates
-    scale: jax.Array  # (p,) theta = start + scale * u
-    fixed: jax.Array  # (q,) values of the fixed parameters
-    coefficient_slots: jax.Array  # (F, n_coef) int
-    initial_slots: jax.Array  # (F, n_states) int
-    data: FlightArrays
-    known: Known | None = None  # set by the compiled solve (`_fit._Ranked`)
-
-
-def _observed(model, integrator, theta, arrays: Arrays):
-    full = jnp.concatenate([theta, arrays.fixed])
-    return observe_flights(
-        model, integrator, full[arrays.coefficient_slots], full[arrays.initial_slots], arrays.data
-    )
-
-
-def residual_vector(model, integrator, theta, arrays: Arrays):
-    """``measured - observed`` for every station and channel, flattened (zeros where
-    not measured; ``inf`` for a flight whose integration failed)."""
-    observed = _observed(model, integrator, theta, arrays)
-    return jnp.where(arrays.data.mask > 0, arrays.data.measured - observed, 0.0).ravel()
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _jacobian_at(model, integrator, u, arrays: Arrays):
-    """``(dr/du, r)`` by forward mode, flight by flight.
-
-    Each flight is differentiated only with respect to its own coefficients and
-    initial conditions (a few tangents, not one per unknown of the whole fit); the
-    blocks are then placed in the columns of the unknowns they came from. Jitted, so
-    that the solver loop's repeated traces reuse one trace of the integration.
-    """
-    theta = arrays.start + arrays.scale * u
-    full = jnp.concatenate([theta, arrays.fixed])
-    slots = jnp.concatenate([arrays.coefficient_slots, arrays.initial_slots], axis=1)  # (F, K)
-    n_coef = arrays.coefficient_slots.shape[1]
-    data = arrays.data
-
-    def one(local, x, constants, knots, splines):
-        def observed(v):
-            out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines)[1]
-            return out, out
-
-        return jax.jacfwd(observed, has_aux=True)(local)  # (S, C, K), (S, C)
-
-    local_jacobian, observed = over_flights(one, full[slots], data.x, data.constants, data.knots, data.splines)
-    measured = data.mask > 0
-    residuals = jnp.where(measured, data.measured - observed, 0.0).ravel()
-    # Column p of the fit's Jacobian collects every local derivative whose slot is p
-    # (slots >= p index fixed values and fall outside).
-    placement = (slots[:, :, None] == jnp.arange(theta.shape[0])).astype(theta.dtype)  # (F, K, P)
-    local_jacobian = jnp.where(measured[..., None], -local_jacobian, 0.0)
-    jacobian = jnp.einsum("fsck,fkp->fscp", local_jacobian, placement).reshape(residuals.shape[0], -1)
-    return jacobian * arrays.scale, residuals
-
-
-def jacobian_in_solve(model, integrator, u, arrays: Arrays):
-    """`_jacobian_at`, traced under the empty abstract mesh that optimistix evaluates
-    its closure-converted objective under: every call inside one compiled solve (the
-    objective's primal, which optimistix traces for its shapes, and its JVP) then
-    reuses one trace of the forward-mode integration (a call outside that context
-    is traced again, ~1 s).
-
-    With ``arrays.known`` in use, its evaluation (which the caller guarantees to be
-    at u = 0) is returned, scaled, without integrating."""
-    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
-        known = arrays.known
-        if known is None:
-            return _jacobian_at(model, integrator, u, arrays)
-        arrays = dataclasses.replace(arrays, known=None)
-        return jax.lax.cond(known.use, lambda: (known.jacobian * arrays.scale, known.residuals),
-                            lambda: _jacobian_at(model, integrator, u, arrays))
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def scaled_residuals(model, integrator, u, arrays: Arrays):
-    """``(r, dr/du)``: residuals as a function of the scaled unknowns ``u`` (theta =
-    start + scale u), and their Jacobian (not differentiated: an output for the
-    solver's `aux`).
-
-    Its JVP materialises the forward-mode Jacobian once and multiplies: solvers that
-    apply the linearisation several times per step (Levenberg-Marquardt) then replay
-    a matrix product, not the integration. Its primal is the JVP's own evaluation,
-    so a linearisation costs one trace and one integration.
-    """
-    jacobian, residuals = jacobian_in_solve(model, integrator, u, arrays)
-    return residuals, jacobian
-
-
-@scaled_residuals.defjvp
-def _scaled_residuals_jvp(model, integrator, primals, tangents):
-    u, arrays = primals
-    du, _ = tangents
-    jacobian, residuals = jacobian_in_solve(model, integrator, u, arrays)
-    return (residuals, jacobian), (jacobian @ du, jnp.zeros_like(jacobian))
-
-
-@eqx.filter_jit
-def _residuals_and_jacobian(model, integrator, theta, arrays):
-    """``(r, dr/dtheta)`` at theta, forward mode (compiled once per problem shape)."""
-
-    def both(t):
-        r = residual_vector(model, integrator, t, arrays)
-        return r, r
-
-    jacobian, residuals = jax.jacfwd(both, has_aux=True)(theta)
-    return residuals, jacobian
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -289,38 +170,39 @@ class Problem:
 
     # -- evaluation -------------------------------------------------------------------------
 
-    def arrays(self, start, scale) -> Arrays:
-        return Arrays(
-            jnp.asarray(start, dtype=float),
-            jnp.asarray(scale, dtype=float),
-            jnp.asarray(self.layout.fixed_values, dtype=float),
-            jnp.asarray(self.layout.coefficient_slots),
-            jnp.asarray(self.layout.initial_slots),
-            self.data,
-        )
+    @property
+    def evaluation(self) -> Evaluation:
+        """How the corrections evaluate this problem (model and integration)."""
+        return Evaluation(self.model, self.integrator)
+
+    def member(self, candidates) -> Member:
+        """This problem as a member of the corrections, from `candidates` ``(K, p)``
+        (or one start ``(p,)``) of the free unknowns (NumPy), padded to a multiple
+        of `policy.CANDIDATES` rows so that one compiled program serves most
+        problems."""
+        candidates = np.atleast_2d(np.asarray(candidates, dtype=float))
+        k = len(candidates)
+        width = -(-k // policy.CANDIDATES) * policy.CANDIDATES
+        padded = np.concatenate([candidates, np.repeat(candidates[-1:], width - k, axis=0)])
+        return Member(padded, np.asarray(k), np.asarray(self.layout.fixed_values, dtype=float),
+                      np.asarray(self.layout.coefficient_slots), np.asarray(self.layout.initial_slots),
+                      self.data)
 
     def residuals_and_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """Residuals ``(N,)`` and their Jacobian ``(N, p)`` at `theta` (NumPy)."""
         theta = np.asarray(theta, dtype=float)
-        r, j = _residuals_and_jacobian(
-            self.model, self.integrator, jnp.asarray(theta), self.arrays(theta, np.ones_like(theta))
-        )
+        r, j = _evaluate.residuals_and_jacobian(self.evaluation, jnp.asarray(theta), self.member(theta))
         return np.asarray(r), np.asarray(j)
 
     def observed(self, theta) -> np.ndarray:
         """Observed channels ``(F, S, C)`` at `theta` (``inf`` where integration failed)."""
         theta = np.asarray(theta, dtype=float)
-        return np.asarray(
-            _observed_jit(self.model, self.integrator, jnp.asarray(theta), self.arrays(theta, np.ones_like(theta)))
-        )
+        return np.asarray(_evaluate.observed(self.evaluation, jnp.asarray(theta), self.member(theta)))
 
     def failed_flights(self, theta) -> list[str]:
         """Names of the flights whose integration fails at `theta`."""
         observed = self.observed(theta)
         return [f.name for f, o in zip(self.flights, observed) if not np.all(np.isfinite(o))]
-
-
-_observed_jit = eqx.filter_jit(_observed)
 
 
 def _number(value, name) -> float:

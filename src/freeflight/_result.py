@@ -10,7 +10,8 @@ Conventions, stated once:
 - ``sd_history``: sd at the start and after each accepted correction;
 - standard errors: the square roots of the diagonal of the covariance
   ``sd^2 (J^T J)^-1`` (J the Jacobian of the residuals at the solution); a parameter
-  in a combination the data cannot determine (rank-deficient J) has ``stderr=None``.
+  in a combination the data cannot determine (rank-deficient J) has ``stderr=None``
+  (`freeflight._statistics` computes them, for batches too).
 """
 
 from __future__ import annotations
@@ -23,24 +24,15 @@ import warnings
 from collections.abc import Mapping
 
 import numpy as np
-import optimistix as optx
 
+from . import _statistics
+from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning
 
-# Singular values of the column-normalised Jacobian below this fraction of the
-# largest mark a combination the data cannot determine.
-RANK_TOLERANCE = 1e-9
 # Pairs correlated above this, with a relative error above `POOR_RELATIVE_ERROR`,
 # are reported as poorly determined.
 POOR_CORRELATION = 0.95
 POOR_RELATIVE_ERROR = 0.5
-
-_STATUS = {
-    int(optx.RESULTS.successful._value): "converged",
-    int(optx.RESULTS.nonlinear_max_steps_reached._value): "max-iterations",
-    int(optx.RESULTS.nonlinear_divergence._value): "diverged",
-    int(optx.RESULTS.nonfinite._value): "non-finite",
-}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,10 +80,12 @@ class FitResult:
 
     Main attributes: `parameters` (``{name: Parameter}``), `converged`, `status`
     (``"converged"``, ``"max-iterations"``, ``"diverged"``, ``"non-finite"``,
-    ``"integration-failed"``), `message`, `iterations`, `sd`, `sd_per_flight`,
-    `sd_per_channel`, `sd_history`, `covariance` and `correlation` (over `free`),
-    `fitted` and `residuals` (``{flight: {channel: array at the stations}}``, NaN
-    where not measured), `warnings`.
+    ``"stalled"``, ``"integration-failed"``, ``"failed"``), `message`, `iterations`
+    (accepted corrections), `steps` (solver steps, rejected ones included), `sd`,
+    `sd_per_flight`, `sd_per_channel`, `sd_history`, `covariance` and `correlation`
+    (over `free`), `jacobian` (of the residual vector with respect to `free` at the
+    solution), `fitted` and `residuals` (``{flight: {channel: array at the
+    stations}}``, NaN where not measured), `warnings`.
     """
 
     problem: object
@@ -112,6 +106,8 @@ class FitResult:
     ssr: float
     n_observations: int
     warnings: tuple[str, ...]
+    jacobian: np.ndarray
+    steps: int = 0
 
     # -- derived -----------------------------------------------------------------------
 
@@ -153,14 +149,27 @@ class FitResult:
 
     @property
     def bic(self) -> float:
-        """Bayesian information criterion, Gaussian errors of unknown variance."""
-        n = self.n_observations
-        return n * math.log(self.ssr / n) + self.n_free * math.log(n)
+        """Bayesian information criterion, Gaussian errors of unknown variance
+        (``-inf`` for a zero sum of squares)."""
+        return float(_statistics.information_criteria(self.ssr, self.n_observations, self.n_free)[1])
 
     @property
     def aic(self) -> float:
-        n = self.n_observations
-        return n * math.log(self.ssr / n) + 2 * self.n_free
+        """Akaike information criterion (``-inf`` for a zero sum of squares)."""
+        return float(_statistics.information_criteria(self.ssr, self.n_observations, self.n_free)[0])
+
+    @property
+    def residual_vector(self) -> np.ndarray:
+        """The residuals as the fit's one vector (flights x stations x channels,
+        stations padded to the longest flight; 0 where not measured): the rows of
+        `jacobian`."""
+        shape = np.asarray(self.problem.data.mask).shape
+        vector = np.zeros(shape)
+        for i, flight in enumerate(self.flights):
+            for k, channel in enumerate(self.model.channel_names):
+                values = np.asarray(self.residuals[flight.name][channel])
+                vector[i, : len(values), k] = np.nan_to_num(values)
+        return vector.ravel()
 
     def values_of(self, flight: str) -> dict[str, float]:
         """``{base name: value}`` of every coefficient and initial condition as `flight`
@@ -300,32 +309,34 @@ class FitResult:
         return pd.DataFrame(rows)
 
 
-def make_result(problem, theta, residuals, jacobian, *, code, solver, records, notes, best) -> FitResult:
-    """Assemble a `FitResult` at `theta` (with its residuals and Jacobian), falling
-    back to the `best` iterate if `theta` does not integrate."""
-    status = _status(code)
-    theta = np.asarray(theta, dtype=float)
+def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
+    """Assemble a `FitResult` from one member's `Outcome` row (NumPy) of the
+    corrections, falling back to its best recorded iterate if the solution does not
+    integrate (status ``"integration-failed"``)."""
+    status = STATUS[int(outcome.status)]
+    theta, residuals, jacobian = (np.asarray(a, dtype=float) for a in (outcome.theta, outcome.residuals,
+                                                                        outcome.jacobian))
+    records = iteration_records(problem, outcome)
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))):
-        theta = np.asarray(best, dtype=float)
+        theta = best_iterate(outcome)
         residuals, jacobian = problem.residuals_and_jacobian(theta)
         status = "integration-failed" if status == "converged" else status
     if not np.all(np.isfinite(residuals)):  # not even the best iterate integrates
         raise AssertionError("the starting point integrated; the best iterate must too")
     converged = status == "converged"
     layout = problem.layout
-    n_obs = problem.n_observations
-    ssr = float(residuals @ residuals)
-    dof = max(n_obs - len(layout.free), 1)
-    sd = math.sqrt(ssr / dof)
-    covariance, undetermined, messages = _covariance(jacobian, sd, layout.free)
-    stderr = np.sqrt(np.clip(np.diag(covariance), 0, None))
+    stats = _statistics.statistics(residuals, jacobian, problem.n_observations)
+    sd = float(stats.sd)
+    covariance = stats.covariance
+    undetermined = {n for n, ok in zip(layout.free, stats.determined) if not ok}
+    messages = _undetermined_messages(stats, layout.free)
     parameters = {}
     free_index = {n: i for i, n in enumerate(layout.free)}
     for name in layout.names:
         if name in free_index:
             i = free_index[name]
             determined = name not in undetermined
-            parameters[name] = Parameter(name, float(theta[i]), float(stderr[i]) if determined else None,
+            parameters[name] = Parameter(name, float(theta[i]), float(stats.stderr[i]) if determined else None,
                                          False, layout.base[name], layout.flight[name], determined)
         else:
             parameters[name] = Parameter(name, layout.fixed[name], None, True, layout.base[name], layout.flight[name])
@@ -334,7 +345,7 @@ def make_result(problem, theta, residuals, jacobian, *, code, solver, records, n
     for message in messages:
         warnings.warn(message, IdentifiabilityWarning, stacklevel=4)
     sd_history = tuple(r.sd for r in records) or (sd,)
-    message = "; ".join(notes + [_MESSAGES[status]])
+    message = "; ".join(list(notes) + [_MESSAGES[status]])
     return FitResult(
         problem=problem,
         parameters=types.MappingProxyType(parameters),
@@ -351,9 +362,11 @@ def make_result(problem, theta, residuals, jacobian, *, code, solver, records, n
         covariance=_readonly(covariance),
         fitted=types.MappingProxyType(fitted),
         residuals=types.MappingProxyType(resid),
-        ssr=ssr,
-        n_observations=n_obs,
+        ssr=float(stats.ssr),
+        n_observations=problem.n_observations,
         warnings=tuple(messages),
+        jacobian=_readonly(jacobian),
+        steps=int(outcome.steps),
     )
 
 
@@ -362,36 +375,56 @@ _MESSAGES = {
     "max-iterations": "stopped at the iteration budget before converging; values are the best iterate",
     "diverged": "the corrections diverged; values are the best iterate",
     "non-finite": "non-finite values during the solve; values are the best iterate",
+    "stalled": "no trial step was accepted for many steps in a row; values are the best iterate",
     "integration-failed": "the final point did not integrate; values are the best iterate",
+    "start-failed": "the starting values do not integrate",
     "failed": "the solver failed; values are the best iterate",
 }
 
 
-def _status(code: int) -> str:
-    """Our status name for an optimistix result code."""
-    return _STATUS.get(int(code), "failed")
+def iteration_records(problem, outcome) -> list[IterationRecord]:
+    """The paper-style log of one member's `Outcome`: sd at the start and after each
+    accepted correction, and the largest relative change of an unknown (0 where the
+    iterates' unknowns were not recorded)."""
+    dof = max(problem.n_observations - len(problem.free), 1)
+    count = int(outcome.count)
+    losses = np.asarray(outcome.history_loss)[:count]
+    ys = np.asarray(outcome.history_y)[:count]
+    start, scale = np.asarray(outcome.start), np.asarray(outcome.scale)
+    records, previous = [], None
+    for index, loss in enumerate(losses):
+        correction = 0.0
+        if ys.shape[-1]:
+            theta = start + scale * ys[index]
+            if previous is not None and theta.size:
+                correction = float(np.max(np.abs(theta - previous)
+                                          / np.maximum(np.abs(theta), np.abs(previous)).clip(1e-300)))
+            previous = theta
+        records.append(IterationRecord(index, float(np.sqrt(2 * loss / dof)), correction))
+    return records
 
 
-def _covariance(jacobian, sd, names):
-    """``sd^2 (J^T J)^-1`` by SVD of the column-normalised Jacobian; names in
-    combinations the data cannot determine, and a warning naming each combination."""
-    p = jacobian.shape[1]
-    if p == 0:
-        return np.zeros((0, 0)), set(), []
-    norms = np.linalg.norm(jacobian, axis=0)
-    norms = np.where(norms > 0, norms, 1.0)
-    _, singular, vt = np.linalg.svd(jacobian / norms, full_matrices=False)
-    keep = singular > RANK_TOLERANCE * singular[0]
-    inverse = (vt[keep].T / singular[keep] ** 2) @ vt[keep]
-    covariance = sd**2 * inverse / np.outer(norms, norms)
-    undetermined, messages = set(), []
-    for vector in vt[~keep]:
-        involved = [(names[i], vector[i]) for i in np.argsort(-np.abs(vector)) if abs(vector[i]) > 0.1]
-        undetermined.update(n for n, _ in involved)
+def best_iterate(outcome) -> np.ndarray:
+    """The recorded iterate of least sum of squares (the start if none is finite)."""
+    count = int(outcome.count)
+    losses = np.asarray(outcome.history_loss)[:count]
+    ys = np.asarray(outcome.history_y)[:count]
+    finite = np.isfinite(losses)
+    if not finite.any() or not ys.shape[-1]:
+        return np.asarray(outcome.start, dtype=float)
+    i = int(np.argmin(np.where(finite, losses, np.inf)))
+    return np.asarray(outcome.start) + np.asarray(outcome.scale) * ys[i]
+
+
+def _undetermined_messages(stats, names) -> list[str]:
+    """A warning naming each combination of unknowns the data cannot determine."""
+    messages = []
+    for vector in np.asarray(stats.null_space)[np.asarray(stats.null)]:
+        involved = [(names[i], vector[i]) for i in np.argsort(-np.abs(vector)) if abs(vector[i]) > _statistics.INVOLVED]
         combination = " ".join(f"{c:+.2f}*{n}" for n, c in involved)
         messages.append(f"the data cannot determine the combination {combination} (scaled); "
                         "fix one of these or add flights that separate them")
-    return covariance, undetermined, messages
+    return messages
 
 
 def _poorly_determined(parameters, covariance, names, undetermined):

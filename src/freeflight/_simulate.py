@@ -76,6 +76,7 @@ class FlightArrays(eqx.Module):
 def stack_flights(model: Model, flights: Sequence) -> FlightArrays:
     """Check that `flights` carry what `model` needs and stack them into arrays.
 
+    The arrays are NumPy (host side); compiled functions take them as they are.
     Raises `DataError` naming the flight and column for a missing channel or input,
     a constant that varies, or a profile that does not cover the stations or (for
     ``density``) is not positive.
@@ -110,7 +111,7 @@ def stack_flights(model: Model, flights: Sequence) -> FlightArrays:
             constants[i, k] = flight.constant(name)
         for p, (profile_x, profile_values) in enumerate(profile_data[i]):
             knots[i, p], splines[i, p] = padded_spline(profile_x, profile_values, n_knots)
-    return FlightArrays(*(jnp.asarray(a) for a in (x, measured, mask, constants, knots, splines)))
+    return FlightArrays(x, measured, mask, constants, knots, splines)
 
 
 def _column(model, flight, name, what):

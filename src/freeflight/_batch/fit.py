@@ -1,5 +1,6 @@
-"""`fit_batch`: chunks of flights through the compiled kernel, stragglers resumed,
-failures rescued from the single-fit start, and the results gathered.
+"""`fit_batch`: every flight its own member of the differential corrections, queued
+through fixed slots on every device; failures rescued from the single-fit start
+through the same queue; the results gathered.
 
 A failing flight never changes the results of the others beyond the integration
 tolerance (shared step sequences make results depend on the company a flight keeps
@@ -8,63 +9,53 @@ at the level of the integrator's rtol/atol).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
 
+from .. import _corrections
+from .. import _policy as policy
+from .. import _statistics
 from .._data import as_flights
 from .._errors import ParameterError
+from .._evaluate import Evaluation
 from .._simulate import Integrator
-from .cores import one_blas_thread
-from .kernel import Kernel
+from .._cpu import one_blas_thread
 from .plan import _check_flights, _guess_table, _members, _plan, _stacked
-from .result import BatchResult, _readonly, _statistics
-from .solver import _CONVERGED, _MAX_ITERATIONS, RELEASE, STATUS, run_members
+from .result import BatchResult, _readonly
 from .starts import _batched_starts, _single_candidates
 
-#: Flights per chunk and device when `chunk_size` is not given. On a CPU the
-#: cost per fit is lowest near 64 (B3 at N = 2,000: 107, 138, 150-166, 126-140, 88
-#: and 38 fits/s at 16, 32, 64, 128, 256 and 512: smaller chunks pay per-step
-#: overhead, larger ones share finer steps and wait longer for their slowest
-#: flight); an accelerator wants thousands of flights in flight.
+#: Slots per device when `chunk_size` is not given. On a CPU the cost per fit is
+#: lowest near 64 (fewer pay per-step overhead, more share finer steps); an
+#: accelerator wants thousands of flights in flight.
 DEFAULT_CHUNK = {"cpu": 64}
 DEFAULT_CHUNK_ACCELERATOR = 8192
+#: Members handed to one call of the compiled program, as a fraction of the slots: a
+#: call runs until its window is loaded, then returns (for progress and rescues),
+#: the members in progress carried into the next call. A quarter of the slots
+#: reports progress about every sixteenth of 64 x (slots / 16) members.
+WINDOW = 0.25
+#: Flights sharing their stations with fewer others than this are fitted with their
+#: own step sequences.
+SHARED_AT_LEAST = 8
 
 
-def _groups(stations: list, multiple: int, smallest: int = 8) -> list:
-    """Chunking keys: flights with identical stations group together (one step
-    sequence); flights whose stations few others share are pooled (own steps)."""
+def _groups(stations: list, smallest: int) -> list:
+    """Queue keys: flights with identical stations share one (one step sequence);
+    flights whose stations few others share are pooled (own steps), key ``b""``."""
     counts: dict = {}
     for key in stations:
         counts[key] = counts.get(key, 0) + 1
-    return [key if counts[key] >= max(smallest, multiple) else b"" for key in stations]
+    return [key if counts[key] >= smallest else b"" for key in stations]
 
 
-def _chunks(order: np.ndarray, groups: list, chunk: int):
-    """Split `order` (flight indices sorted by group) into runs of at most `chunk`
-    flights of one group."""
-    out, begin = [], 0
-    while begin < len(order):
-        end = begin
-        while end < len(order) and end - begin < chunk and groups[order[end]] == groups[order[begin]]:
-            end += 1
-        out.append(order[begin:end])
-        begin = end
-    return out
-
-
-def _padded_size(n: int, chunk: int, multiple: int) -> int:
-    """The one member count of every compiled call of a batch of `n` flights:
-    `chunk`, or for a smaller batch the next power of two; a multiple of
-    `multiple`. Remainders, stragglers and rescues are padded to it, so that one
-    program (per step-sharing mode) serves the whole batch."""
-    size = min(chunk, 1 << max(int(n - 1).bit_length(), 0))
-    return max(multiple, -(-size // multiple) * multiple)
+def _slots(n: int, chunk: int) -> int:
+    """Slots of a queue of `n` members on one device: `chunk`, or for fewer members
+    the next power of two (so that few programs serve every batch size)."""
+    return max(1, min(chunk, 1 << max(int(n - 1).bit_length(), 0)))
 
 
 @one_blas_thread
@@ -77,7 +68,7 @@ def fit_batch(
     guess=None,
     solver: str = "levenberg-marquardt",
     integrator: Integrator | None = None,
-    max_iterations: int = 100,
+    max_iterations: int = policy.MAX_ITERATIONS,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -96,23 +87,25 @@ def fit_batch(
     - `guess`: starting values: ``{base: number or per-flight array}``,
       ``{"name[flight]": number}``, or a DataFrame indexed by flight name with base
       names as columns; a guess always overrides the data-based start.
-    - `solver`: ``"levenberg-marquardt"`` (default; ``"auto"`` is the same) or
-      ``"gauss-newton"`` (the paper's undamped corrections).
+    - `solver`: a solver of `freeflight._policy` (default ``"levenberg-marquardt"``;
+      ``"auto"`` also retries the flights it did not converge with damped
+      Gauss-Newton; ``"gauss-newton"`` is the paper's undamped corrections).
     - `integrator`: solver and tolerances of the integration (`Integrator`).
     - `max_iterations`: solver steps per flight.
-    - `chunk_size`: flights per compiled call and device (default 64 on a CPU,
+    - `chunk_size`: flights solved side by side per device (default 64 on a CPU,
       8192 on an accelerator); memory grows linearly with it.
-    - `devices`: devices to shard each chunk over (default ``jax.devices()``: every
-      CPU core once `use_cpu_cores` was called, every GPU).
-    - `progress`: called on the host as ``progress(done, total)`` (flights) after
-      every chunk.
+    - `devices`: devices to spread the flights over (default ``jax.devices()``:
+      every CPU core once `use_cpu_cores` was called, every GPU). In a
+      multi-process run, each process fits its own flights on its own devices.
+    - `progress`: called on the host as ``progress(done, total)`` (flights, rescues
+      included in both once queued) after every window of the queue.
     - `shared_steps`: share one step sequence among flights with identical
       stations (default: yes where they are identical); False integrates each
       flight with its own steps.
     - `rescue`: refit flights that did not converge from the single fit's
-      data-based start (`Problem.starting_values` without the guess; slower per
-      flight), as `fit` does with ``restart=True``; a refit replaces the first only
-      if it converges. ``info["rescued"]`` counts them.
+      data-based start (`Problem.start_candidates` without the guess), as `fit`
+      does with ``restart=True``; queued behind the others, and the refit replaces
+      the first only if it converges. ``info["rescued"]`` counts them.
 
     **Returns:** a `BatchResult`. Flights that do not converge have NaN `values`
     and their status says why; they never alter the other flights' results.
@@ -126,189 +119,180 @@ def fit_batch(
     flights = as_flights(flights)
     names = flights.names
     n = len(flights)
-    if solver not in ("levenberg-marquardt", "auto", "gauss-newton"):
-        raise ParameterError(f"unknown solver {solver!r} for fit_batch; use 'levenberg-marquardt' or 'gauss-newton'")
-    if max_iterations < 1:
-        raise ParameterError(f"max_iterations must be at least 1, not {max_iterations}")
+    if solver not in policy.SOLVERS:
+        raise ParameterError(f"unknown solver {solver!r} for fit_batch; use one of {', '.join(policy.SOLVERS)}")
+    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
+        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
     plan = _plan(model, n, fix, free, integrator)
     _check_flights(plan, flights)
     guess_table = _guess_table(guess, plan, names)
-    layout = plan.layout
-    slots = (np.asarray(layout.coefficient_slots), np.asarray(layout.initial_slots))
     devices = tuple(devices or jax.devices())
-    if jax.process_count() > 1:
-        local = [d for d in devices if d.process_index == jax.process_index()]
-        multiple = len(local)
-    else:
-        multiple = len(devices)
-    default = DEFAULT_CHUNK.get(devices[0].platform, DEFAULT_CHUNK_ACCELERATOR)
-    chunk = max(1, int(chunk_size or default)) * multiple
+    if jax.process_count() > 1:  # each process fits its own flights on its own devices
+        devices = tuple(d for d in devices if d.process_index == jax.process_index()) or devices
+    chunk = max(1, int(chunk_size or DEFAULT_CHUNK.get(devices[0].platform, DEFAULT_CHUNK_ACCELERATOR)))
     n_stations = max(f.n_stations for f in flights)
     n_knots = max([len(f.profile(p)[0]) for f in flights for p in model.profiles] or [2])
-    if jax.process_count() > 1:
-        n_stations, n_knots = _agree_on_shapes(n_stations, n_knots)
     stacked = _stacked(plan, flights, n_stations, n_knots)
     stations = [stacked.x[i].tobytes() for i in range(n)]
-    groups = _groups(stations, multiple) if shared_steps is not False else [b""] * n
-    order = np.array(sorted(range(n), key=lambda i: (groups[i], i)), dtype=int)
-    size = _padded_size(n, chunk, multiple)
-    pieces = [(rows, size) for rows in _chunks(order, groups, size)]
-    if jax.process_count() > 1:
-        pieces = _agree_on_pieces(pieces, chunk)
-
-    kernel = Kernel(model, plan.integrator, damped=solver != "gauss-newton")
-    outputs: dict[str, np.ndarray] = {}
-    vectorised = np.zeros(n, bool)
-    modes, done = [], 0
+    groups = _groups(stations, SHARED_AT_LEAST) if shared_steps is not False else [b""] * n
+    starts = _Starts(plan, flights, guess_table)
+    outcomes: dict[int, object] = {}
+    modes = []
+    progressed = [0]
     if progress is not None:
         progress(0, n)
-
-    def pad(rows, size):
-        return np.concatenate([rows, np.repeat(rows[:1], size - len(rows))]) if len(rows) else np.zeros(size, int)
-
-    def shared_of(rows):
-        return bool(shared_steps is not False and len({stations[i] for i in rows}) == 1)
-
-    sharing = [shared_of(pad(rows, size)) for rows, size in pieces]
-    if jax.process_count() > 1:  # one program everywhere: share steps only where every process can
-        sharing = _agree_on_sharing(sharing)
-
-    def prepare(rows, size, starts_of, shared):
-        """The kernel and members fitting flights `rows` (padded to `size` members)
-        from the candidate starts ``starts_of(padded)`` (``(size, p)`` or
-        ``(size, K, p)``, ranked in the solve)."""
-        padded = pad(rows, size)
+    for key in sorted(set(groups), key=lambda k: (k == b"", k)):
+        rows = [i for i in range(n) if groups[i] == key]
+        shared = key != b"" or (shared_steps is not False and len({stations[i] for i in rows}) == 1)
         modes.append("shared-steps" if shared else "per-flight")
-        return dataclasses.replace(kernel, shared_steps=shared), _members(plan, stacked, starts_of(padded), padded)
+        slots = _slots(-(-len(rows) // len(devices)), chunk)
+        window = max(1, int(WINDOW * slots))
+        queue = rows
+        for attempt in policy.attempts(solver):
+            corrections = _corrections.Corrections(Evaluation(model, plan.integrator, shared_steps=shared), attempt,
+                                                   slots=slots, window=window, max_steps=int(max_iterations))
 
-    def run(rows, size, starts_of, shared, budget=max_iterations, release=0.0):
-        out = run_members(*prepare(rows, size, starts_of, shared), slots, max_iterations=budget, devices=devices,
-                          release=release)
-        return {k: v[: len(rows)] for k, v in out.items()}
+            def follow_up(ids, outcome):
+                """A rescue (the single fit's data-based start) for each flight whose
+                vectorised or guessed start did not converge, queued behind the rest."""
+                if not rescue:
+                    return None
+                return starts.rescues([i for i, status in zip(ids, outcome.status)
+                                       if status != _corrections.CONVERGED])
 
-    def single_starts(rows, guesses=guess_table):
-        """The single fit's candidates per flight, ``(len(rows), K, p)`` (a flight
-        with fewer repeats its last)."""
-        cache: dict[int, np.ndarray] = {}
-        for i in rows:
-            if i not in cache:
-                cache[i] = _single_candidates(plan, flights[i], plan.fixed_values[i], guesses[i])
-        per_row = [cache[i] for i in rows]
-        return np.stack([[c[min(k, len(c) - 1)] for k in range(max(map(len, per_row)))] for c in per_row])
+            def report(done, total, base=progressed[0]):
+                if progress is not None:
+                    progress(min(base + done, n), max(n, base + total))
 
-    def batch_starts(rows):
-        table = guess_table[rows]
+            results = _corrections.run(corrections, queue, lambda ids: _members(plan, stacked, *starts.of(ids)),
+                                       devices=devices if devices != tuple(jax.devices()[:1]) else None,
+                                       follow_up=follow_up, progress=report)
+            for ident, outcome in sorted(results.items()):
+                flight = starts.flight_of(ident)
+                if ident != flight and outcome.status != _corrections.CONVERGED:
+                    continue  # a rescue replaces the first fit only if it converges
+                if ident != flight:
+                    starts.rescued.add(flight)
+                outcomes[flight] = outcome
+            queue = [i for i in rows if outcomes[i].status != _corrections.CONVERGED]
+            if not queue:
+                break
+            starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
+        progressed[0] += len(rows)
+    return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
+                   solver, starts)
+
+
+class _Starts:
+    """The candidates of every member of a batch: the flight's guess, else the
+    model's vectorised start (`Model.batch_start`) for flights at common stations,
+    else the single fit's candidates (`Problem.start_candidates`); and rescues, new
+    members (ids from N on) of a flight that start from the single fit's data-based
+    candidates."""
+
+    def __init__(self, plan, flights, guess_table):
+        self.plan, self.flights, self.guess = plan, flights, guess_table
+        self.n = len(flights)
+        self.vectorised = np.zeros(self.n, bool)
+        self.guessed = np.any(np.isfinite(guess_table), axis=1)
+        self._rescue_of: dict[int, int] = {}  # rescue id -> flight
+        self._fixed_start: dict[int, np.ndarray] = {}  # flight -> its start, for a later solver
+        self.rescued: set[int] = set()
+
+    def flight_of(self, ident: int) -> int:
+        return self._rescue_of.get(ident, ident)
+
+    def of(self, ids):
+        """``(candidates (len(ids), K, p), counts, rows)`` for member ids."""
+        ids = list(ids)
+        tables, counts = [None] * len(ids), [0] * len(ids)
+        fresh = [j for j, i in enumerate(ids) if i < self.n and i not in self._fixed_start]
+        if fresh:
+            table, count = self._first([ids[j] for j in fresh])
+            for k, j in enumerate(fresh):
+                tables[j], counts[j] = table[k], count[k]
+        for j, i in enumerate(ids):
+            if i in self._fixed_start:
+                tables[j], counts[j] = self._fixed_start[i][None], 1
+            elif i >= self.n:
+                candidates = self._single(self._rescue_of[i], unguessed=True)
+                tables[j], counts[j] = candidates, len(candidates)
+        width = max(policy.CANDIDATES, -(-max(len(t) for t in tables) // policy.CANDIDATES) * policy.CANDIDATES)
+        padded = np.stack([np.concatenate([t, np.repeat(t[-1:], width - len(t), axis=0)]) for t in tables])
+        return padded, np.array(counts), np.array([self.flight_of(i) for i in ids])
+
+    def _first(self, rows):
+        table = self.guess[rows]
         if np.all(np.isfinite(table)):
-            return table
-        starts = _batched_starts(plan, flights, rows, table)
-        if starts is None:
-            return single_starts(rows)
-        vectorised[rows] = True
-        return starts
+            return table[:, None, :], np.ones(len(rows), int)
+        batched = _batched_starts(self.plan, self.flights, np.asarray(rows), table)
+        if batched is not None:
+            self.vectorised[rows] = True
+            return batched, np.full(len(rows), batched.shape[1])
+        singles = [self._single(i) for i in rows]
+        return singles, [len(c) for c in singles]
 
-    def gather(rows, fitting):
-        nonlocal done
-        for key, value in fitting.result().items():
-            outputs.setdefault(key, np.zeros((n,) + value.shape[1:], value.dtype))[rows] = value[: len(rows)]
-        done += len(rows)
-        if progress is not None and len(rows):
-            progress(done, n)
+    def _single(self, flight, unguessed=False):
+        guess = np.full(self.guess.shape[1], np.nan) if unguessed else self.guess[flight]
+        return _single_candidates(self.plan, self.flights[flight], self.plan.fixed_values[flight], guess)
 
-    # The chunks, fitted by a thread of their own: the host computes the next
-    # chunk's starting values while the devices fit the current one.
-    release = RELEASE if jax.process_count() == 1 else 0.0
-    with ThreadPoolExecutor(1) as runner:
-        pending = None
-        for (rows, size), shared in zip(pieces, sharing):
-            prepared = prepare(rows, size, batch_starts, shared)
-            if pending is not None:
-                gather(*pending)
-            pending = rows, runner.submit(run_members, *prepared, slots, max_iterations=max_iterations,
-                                          devices=devices, release=release)
-        if pending is not None:
-            gather(*pending)
+    def rescues(self, flights):
+        """New member ids rescuing `flights` (those worth it: a vectorised start or a
+        guess, which the single fit's data-based start may beat; once each)."""
+        worth = [f for f in flights if f < self.n and (self.vectorised[f] or self.guessed[f])
+                 and f not in self._rescue_of.values()]
+        ids = list(range(self.n + len(self._rescue_of), self.n + len(self._rescue_of) + len(worth)))
+        self._rescue_of.update(zip(ids, worth))
+        return ids
 
-    # The few slow flights released by their chunks, resumed together from their best
-    # iterate (same groups, so shared steps where they were shared).
-    released = np.flatnonzero(outputs["start_ok"] & (outputs["status"] == _MAX_ITERATIONS)
-                              & (outputs["iterations"] < max_iterations))
-    for rows in _chunks(released[np.argsort([groups[i] for i in released], kind="stable")], groups, size):
-        budget = int(max_iterations - outputs["iterations"][rows].min())
-        out = run(rows, size, lambda padded: outputs["theta"][padded], shared_of(pad(rows, size)), budget=budget)
-        used = outputs["iterations"][rows]
-        for key, value in out.items():
-            if key != "start":  # the flight's start stays the one it started from
-                outputs[key][rows] = value
-        outputs["iterations"][rows] = np.minimum(used + out["iterations"], max_iterations)
+    def restart(self, flights, outcomes):
+        """Later members of `flights` start where their fits started (the chosen
+        candidate), as ``"auto"``'s next solver does in `fit`."""
+        for f in flights:
+            self._fixed_start[f] = np.asarray(outcomes[f].start, dtype=float)
 
-    rescued = 0
-    # Worth a rescue: a vectorised start (the single fit's heuristics go further) or a
-    # guess (the data-based start may do better); a flight that started from the
-    # single fit's own start already failed from it.
-    guessed = np.any(np.isfinite(guess_table), axis=1)
-    retry = np.flatnonzero((outputs["status"] != _CONVERGED) & (vectorised | guessed)) if rescue else np.zeros(0, int)
-    if jax.process_count() > 1:  # a rescue round would need every process to agree on it
-        retry = retry[:0]
-    unguessed = np.full_like(guess_table, np.nan)
-    for rows in _chunks(retry[np.argsort([groups[i] for i in retry], kind="stable")], groups, size):
-        out = run(rows, size, lambda padded: single_starts(padded, unguessed), shared_of(pad(rows, size)))
-        better = out["status"] == _CONVERGED
-        for key, value in out.items():
-            outputs[key][rows[better]] = value[better]
-        rescued += int(better.sum())
 
-    outputs["mask"] = stacked.mask
-    sd, covariance, stderr, n_obs = _statistics(outputs, outputs["mask"], len(plan.free_bases))
-    converged = outputs["status"] == _CONVERGED
-    values = np.where(converged[:, None], outputs["theta"], np.nan)
-    stderr = np.where(converged[:, None], stderr, np.nan)
-    covariance = np.where(converged[:, None, None], covariance, np.nan)
-    seconds = time.perf_counter() - began
+def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts) -> BatchResult:
+    """The `BatchResult` of every flight's final `Outcome` (statistics by
+    `freeflight._statistics`, as a single fit's)."""
+    n = len(names)
+    rows = [outcomes[i] for i in range(n)]
+    status = np.array([int(o.status) for o in rows])
+    theta = np.stack([o.theta for o in rows])
+    start = np.stack([o.start for o in rows])
+    residuals = np.stack([o.residuals for o in rows])
+    jacobian = np.stack([o.jacobian for o in rows])
+    iterations = np.array([max(int(o.count) - 1, 0) for o in rows])
+    n_obs = stacked.mask.reshape(n, -1).sum(axis=1).astype(int)
+    started = status != _corrections.START_FAILED
+    finite = started & np.all(np.isfinite(residuals), axis=1) & np.all(np.isfinite(jacobian), axis=(1, 2))
+    stats = _statistics.statistics(np.where(finite[:, None], residuals, 0.0),
+                                   np.where(finite[:, None, None], jacobian, 0.0), n_obs)
+    converged = (status == _corrections.CONVERGED) & finite
+    sd = np.where(finite, stats.sd, np.nan)
+    values = np.where(converged[:, None], theta, np.nan)
+    stderr = np.where(converged[:, None], stats.stderr, np.nan)
+    covariance = np.where(converged[:, None, None], stats.covariance, np.nan)
+    names_of_status = [_corrections.STATUS[s] if f or s == _corrections.START_FAILED else "integration-failed"
+                       for s, f in zip(status, finite)]
     return BatchResult(
         model=model,
         flights=tuple(names),
         free=plan.free_bases,
         values=_readonly(values),
         stderr=_readonly(stderr),
-        best=_readonly(outputs["theta"]),
-        start=_readonly(outputs["start"]),
+        best=_readonly(theta),
+        start=_readonly(start),
         covariance=_readonly(covariance),
         converged=_readonly(converged, bool),
-        status=tuple(STATUS[int(s)] for s in outputs["status"]),
-        iterations=_readonly(outputs["iterations"], int),
+        status=tuple(names_of_status),
+        iterations=_readonly(iterations, int),
         sd=_readonly(sd),
         n_observations=_readonly(n_obs, int),
         fixed=types.MappingProxyType({b: _readonly(plan.fixed_values[:, j]) for j, b in enumerate(plan.fixed_bases)}),
         info=types.MappingProxyType({
             "seconds": seconds, "fits_per_second": n / seconds if seconds > 0 else float("nan"),
-            "chunks": len(pieces), "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
-            "solver": "gauss-newton" if solver == "gauss-newton" else "levenberg-marquardt",
-            "rescued": rescued, "vectorised_start": int(vectorised.sum()),
+            "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
+            "solver": solver, "rescued": len(starts.rescued), "vectorised_start": int(starts.vectorised.sum()),
         }),
     )
-
-
-def _agree_on_shapes(n_stations: int, n_knots: int) -> tuple[int, int]:
-    """The largest station and knot counts of any process (one program shape)."""
-    from jax.experimental import multihost_utils
-
-    sizes = np.asarray(multihost_utils.process_allgather(np.array([n_stations, n_knots])))
-    return int(sizes[..., 0].max()), int(sizes[..., 1].max())
-
-
-def _agree_on_sharing(sharing: list) -> list:
-    """Share steps in chunk i only where every process's chunk i can."""
-    from jax.experimental import multihost_utils
-
-    flags = np.asarray(multihost_utils.process_allgather(np.array(sharing, dtype=np.int32)))
-    return [bool(v) for v in flags.reshape(-1, len(sharing)).all(axis=0)]
-
-
-def _agree_on_pieces(pieces, chunk):
-    """Every process runs the same number of chunks of one size (SPMD): pad with
-    empty chunks up to the largest count of any process."""
-    from jax.experimental import multihost_utils
-
-    most = int(np.max(np.asarray(multihost_utils.process_allgather(np.array([len(pieces)])))))
-    pieces = [(rows, chunk) for rows, _ in pieces]
-    return pieces + [(np.zeros(0, int), chunk) for _ in range(most - len(pieces))]

@@ -1,5 +1,5 @@
 """Host side of `fit_batch`: the layout every flight shares, guesses, checks, and
-the flights stacked (padded to common sizes) into members of the compiled kernel."""
+the flights stacked (padded to common sizes) into members of the corrections."""
 
 from __future__ import annotations
 
@@ -7,14 +7,13 @@ import dataclasses
 import warnings
 from collections.abc import Mapping, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 from .._errors import DataError, ParameterError, UnitsWarning
 from .._model import Model
 from .._parameters import Layout, split_name
+from .._evaluate import Member
 from .._simulate import FlightArrays, Integrator, stack_flights
-from .kernel import Members
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,17 +93,21 @@ def _guess_table(guess, plan: _Plan, names: Sequence[str]) -> np.ndarray:
 
 def _stacked(plan: _Plan, flights, n_stations: int, n_knots: int) -> FlightArrays:
     """Every flight stacked (NumPy), padded to `n_stations` and `n_knots`."""
-    data = _pad_data(stack_flights(plan.model, flights), n_stations, n_knots)
-    return FlightArrays(*(np.asarray(a) for a in (data.x, data.measured, data.mask, data.constants, data.knots,
-                                                   data.splines)))
+    return _pad_data(stack_flights(plan.model, flights), n_stations, n_knots)
 
 
-def _members(plan: _Plan, stacked: FlightArrays, starts: np.ndarray, rows: np.ndarray) -> Members:
-    """Members (one flight each; NumPy) for the flights `rows` of `stacked`, from
-    `starts` (``(len(rows), p)`` or candidates ``(len(rows), K, p)``)."""
+def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts: np.ndarray,
+             rows: np.ndarray) -> Member:
+    """Members (one flight each; NumPy, leading axis len(rows)) for the flights
+    `rows` of `stacked`, from `candidates` ``(len(rows), K, p)`` of which the first
+    `counts` are real."""
     data = FlightArrays(*(np.asarray(a)[rows][:, None] for a in (stacked.x, stacked.measured, stacked.mask,
                                                                  stacked.constants, stacked.knots, stacked.splines)))
-    return Members(np.asarray(starts), np.asarray(plan.fixed_values[rows]), data)
+    n = len(rows)
+    slots = (np.asarray(plan.layout.coefficient_slots), np.asarray(plan.layout.initial_slots))
+    return Member(np.asarray(candidates, dtype=float), np.asarray(counts), np.asarray(plan.fixed_values[rows]),
+                  np.broadcast_to(slots[0], (n,) + slots[0].shape), np.broadcast_to(slots[1], (n,) + slots[1].shape),
+                  data)
 
 
 def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays:
@@ -125,8 +128,7 @@ def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays
         end = np.zeros(splines.shape[:2] + (extra, 4))
         end[..., 0] = (a + h * (b + h * (c + h * d)))[..., None]  # constant continuation, as `padded_spline`
         splines = np.concatenate([splines, end], axis=2)
-    return FlightArrays(jnp.asarray(x), jnp.asarray(measured), jnp.asarray(mask), data.constants,
-                        jnp.asarray(knots), jnp.asarray(splines))
+    return FlightArrays(x, measured, mask, np.asarray(data.constants), knots, splines)
 
 
 def _check_flights(plan: _Plan, flights):

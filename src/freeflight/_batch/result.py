@@ -18,14 +18,17 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Model
-from .._result import RANK_TOLERANCE
 
 #: What each status (`solver.STATUS`) means for the user.
 _MESSAGES = {
-    "converged": "converged: Gauss-Newton correction below tolerance",
+    "converged": "converged: corrections and residual changes below tolerance",
     "max-iterations": "stopped at the iteration budget; values are NaN, best iterate in `best`",
-    "diverged": "no step reduced the sum of squares (or Gauss-Newton diverged); values are NaN",
+    "diverged": "the corrections diverged; values are NaN",
+    "non-finite": "non-finite values during the solve; values are NaN",
+    "stalled": "no trial step was accepted for many steps in a row; values are NaN, last iterate in `best`",
+    "integration-failed": "the final point did not integrate; values are NaN",
     "start-failed": "the starting values do not integrate; give a better guess for this flight",
+    "failed": "the solver failed; values are NaN",
 }
 
 
@@ -196,22 +199,3 @@ class BatchResult:
 
             write_text_atomic(path, text + "\n")
         return text
-
-
-def _statistics(outputs: dict, mask: np.ndarray, n_free: int):
-    """sd, covariance and standard errors of every member (NumPy, batched)."""
-    residuals, jacobian = outputs["residuals"], outputs["jacobian"]
-    n_obs = mask.reshape(len(mask), -1).sum(axis=1).astype(int)
-    ssr = np.sum(residuals**2, axis=1)
-    sd = np.sqrt(ssr / np.maximum(n_obs - n_free, 1))
-    sd = np.where(outputs["start_ok"], sd, np.nan)
-    with np.errstate(all="ignore"):
-        norms = np.linalg.norm(jacobian, axis=1, keepdims=True)
-        norms = np.where(np.isfinite(norms) & (norms > 0), norms, 1.0)
-        _, s, vt = np.linalg.svd(np.nan_to_num(jacobian / norms), full_matrices=False)
-        keep = s > RANK_TOLERANCE * s[:, :1]
-        inverse = np.einsum("bkp,bk,bkq->bpq", vt, np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0), vt)
-        covariance = sd[:, None, None] ** 2 * inverse / (norms[:, 0, :, None] * norms[:, 0, None, :])
-        undetermined = np.einsum("bk,bkp->bp", ~keep, np.abs(vt) > 0.1) > 0
-        stderr = np.where(undetermined, np.nan, np.sqrt(np.clip(np.diagonal(covariance, axis1=1, axis2=2), 0, None)))
-    return sd, covariance, stderr, n_obs

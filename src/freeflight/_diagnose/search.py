@@ -41,11 +41,12 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from .._data import as_flights
-from .._errors import FitError, FreeflightError, ParameterError
+from .._errors import FreeflightError, ParameterError
 from .._parameters import split_name
 from .._problem import Problem
 from . import extensions as registry
-from .batch import BATCH, Job, Refit, padded_size, refit_many
+from .._fit import fit
+from .batch import Job, Refit, padded_size, refit_many
 from .checks import autocorrelation_note, residual_checks
 from .findings import Diagnosis, Finding
 from .stats import f_sf
@@ -143,26 +144,15 @@ def diagnose(
     flights = as_flights(flights)
     chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions))
     spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free))
-    problem = spec.problem(flights, integrator)
+    # The base fit is `fit`'s own: the same start, solvers and policy.
+    base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
+               integrator=integrator)
+    problem = base.problem
     integrator = problem.integrator
     # One padded width for every refit of the diagnosis: room for two more unknowns.
     width = padded_size(len(problem.free) + 2)
-    stand_in = _stand_in(spec, problem, flights)
-    # Damped Gauss-Newton from the start `fit` would choose; if that fails, from every
-    # start of the model's heuristic (the same compiled solve); Levenberg-Marquardt from
-    # all of them last.
-    job = Job(problem, problem.starting_values(guess), stand_in, width=width)
-    base_refit = refit_many([job], solvers=("auto",))[0]
-    others = []
-    if not base_refit.ok:
-        others = [Job(problem, start, stand_in, width=width) for start in _heuristic_starts(problem, guess)]
-        base_refit = _best([base_refit, *refit_many(others, solvers=("auto",))]) if others else base_refit
-    if not base_refit.ok:
-        base_refit = _best([base_refit, *refit_many([job, *others], solvers=("levenberg-marquardt",))])
-    if base_refit.result is None:
-        raise FitError(f"diagnose: the fit of model {model.name!r} failed ({base_refit.error})")
+    base_refit = Refit(base, base.residual_vector, np.asarray(base.jacobian))
     _report(progress, 1, 1, f"fit of {model.name}")
-    base = base_refit.result
     checks = residual_checks(base, alpha)
     usable = tuple(e for e in chosen if _applies(e, problem))
     folds = _folds(problem)
@@ -206,61 +196,6 @@ def _applies(extension, problem) -> bool:
         return bool(extension.applies(problem))
     except Exception:  # a user's extension must not stop a diagnosis; it simply does not apply
         return False
-
-
-def _stand_in(spec, problem, flights):
-    """The given fit on the extended model (extensions held at 0): the same unknowns,
-    residuals and fixed values, and the same compiled solve as the candidates. None
-    where the layouts differ (then the given model is solved itself)."""
-    home = extended(spec.model)
-    if home is spec.model:
-        return None
-    try:
-        stand_in = dataclasses.replace(spec, model=home).problem(flights, problem.integrator)
-    except FreeflightError:
-        return None
-    fixed = stand_in.layout.fixed
-    same = stand_in.free == problem.free and all(fixed.get(n) == v for n, v in problem.layout.fixed.items())
-    return stand_in if same else None
-
-
-def _heuristic_starts(problem, guess) -> list[np.ndarray]:
-    """One start per candidate of the model's starting-value heuristic (at most a
-    batch), the user's guess overriding each: the fallback when the fit from the start
-    that `fit` chooses (the candidate of least initial misfit) does not converge."""
-    layout, model = problem.layout, problem.model
-    if model.start is None:
-        return []  # the start `fit` chose was the only one
-    chosen = set()
-    for given in dict(guess or {}):
-        chosen.update(layout.resolve(given))
-    plain = dataclasses.replace(problem, model=model.replace(start=None))  # host-side assembly only
-    shared_fixed = {layout.base[n]: v for n, v in layout.fixed.items() if layout.flight[n] is None}
-    try:
-        suggested = model.start(model, problem.flights, shared_fixed) or {}
-    except Exception:  # a start heuristic must never stop a fit (`fit` already warned about it)
-        return []
-    suggested = [suggested] if isinstance(suggested, Mapping) else list(suggested)
-    starts = []
-    for candidate in list(suggested)[:BATCH]:
-        usable = {}
-        for key, value in dict(candidate).items():
-            try:
-                names = layout.resolve(key)
-            except FreeflightError:
-                continue
-            if np.isfinite(value) and not set(names) & set(layout.fixed) and not set(names) <= chosen:
-                usable[key] = float(value)
-        starts.append(plain.starting_values({**usable, **dict(guess or {})}))
-    return starts
-
-
-def _best(refits) -> Refit:
-    """The converged refit of least sum of squares, else the best of the rest."""
-    ran = [r for r in refits if r.result is not None]
-    if not ran:
-        return refits[0]
-    return min(ran, key=lambda r: (not r.result.converged, r.result.ssr))
 
 
 def _round(usable, spec, current, flights, integrator, folds, alpha, progress, round_index, notes, width):

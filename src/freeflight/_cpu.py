@@ -1,5 +1,19 @@
-"""CPU cores for `fit_batch`: cores as JAX devices (blocks of a chunk side by side),
-and one BLAS thread while it runs (so that no core is lost to spinning threads)."""
+"""How freeflight uses the CPU: cores as JAX devices (`fit_batch` spreads its queues
+over them), one BLAS thread while a batch runs, and XLA's CPU scheduler kept from
+spreading small operations over threads.
+
+The programs of the differential corrections are loops of many small operations
+(an integration step of a few flights is microseconds of arithmetic). XLA's CPU
+"concurrency optimized scheduler" runs independent operations of such a loop on
+several threads, which then wait for one another at every step: measured on the four
+Gemini flights (2-core machine, one core busy with other work), a compiled fit took
+18.5 ms and 1.8 cores with it, 10.6 ms and 1.05 cores without; batches were no
+faster with it. It is an XLA flag read when JAX starts its CPU backend (a
+per-program ``compiler_options`` entry did not take effect), so `quiet_scheduler`
+sets it in ``XLA_FLAGS`` at ``import freeflight`` unless the flag is given there
+already or ``FREEFLIGHT_XLA_SCHEDULER=keep`` is set. It changes nothing once JAX has
+computed something in the process.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +23,20 @@ import os
 import jax
 from threadpoolctl import threadpool_limits
 
-from .._errors import FreeflightError
+from ._errors import FreeflightError
+
+#: The XLA flag `quiet_scheduler` sets.
+SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def quiet_scheduler() -> bool:
+    """Add ``SCHEDULER_FLAG=false`` to ``XLA_FLAGS`` (see the module docstring);
+    True when it was added."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SCHEDULER_FLAG in flags or os.environ.get("FREEFLIGHT_XLA_SCHEDULER", "") == "keep":
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {SCHEDULER_FLAG}=false".strip()
+    return True
 
 
 def use_cpu_cores(count: int | None = None) -> int:

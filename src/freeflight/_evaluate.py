@@ -1,0 +1,367 @@
+"""Residuals and their forward-mode Jacobian for members of a fit: the paper's
+parametric differentiation, for one problem or many at once.
+
+A *member* is one least-squares problem: one or several flights, the unknowns
+``theta`` they share or own, and fixed values; `Member` holds its arrays. For every
+flight, forward mode through the integrator differentiates the observed channels
+with respect to that flight's own coefficients and initial conditions (a few
+tangents, not one per unknown of the whole fit); the blocks are then placed in the
+columns of the unknowns they came from::
+
+    r(theta) = measured - observed(theta)       (every flight, station, channel; 0 where not measured)
+    J(theta) = dr / dtheta
+
+`Objective` is the function optimistix sees: residuals in scaled unknowns u
+(``theta = start + scale * u``), with a JVP that multiplies by the materialised
+Jacobian, so that a solver applying the linearisation several times per step replays
+a matrix product, not the integration.
+
+Evaluated for one member, the flights are integrated one by one (a single flight
+without `vmap`: a vmapped integration loop costs 2.5x even for one member). When
+the corrections run many members side by side (`jax.vmap` over members), the
+batched evaluation integrates every flight of every member at once; with
+``shared_steps`` (flights at identical stations) as *one* ODE whose step-size
+control takes the largest error of any flight, so every flight is integrated at
+least as finely as alone and the batch shares one step sequence (measured: 205-280
+us per flight against 570-640 us vmapped). The batched rule is a
+`jax.custom_batching.custom_vmap`, so the solver code is the same for one member and
+for many.
+
+A failed integration never produces numbers: its residuals are ``inf``, which the
+corrections treat as a rejected step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+from ._model import Model
+from ._simulate import FlightArrays, Integrator, blow_up_limit, flight_functions, over_flights, solve_flight
+
+
+class Member(eqx.Module):
+    """One least-squares problem as arrays (a leading axis when stacked: `Members`).
+
+    - `candidates` ``(K, p)``: start candidates of the free unknowns; rows past
+      `count` repeat the last and are never evaluated;
+    - `count` ``()``: how many candidates are real (>= 1);
+    - `fixed` ``(q,)``: values of the fixed parameters;
+    - `coefficient_slots` ``(F, n_coef)``, `initial_slots` ``(F, n_states)``:
+      indices into ``concat(theta, fixed)`` of every flight's coefficients and
+      initial states (`Layout`);
+    - `data`: the member's F flights (`FlightArrays`).
+    """
+
+    candidates: jax.Array
+    count: jax.Array
+    fixed: jax.Array
+    coefficient_slots: jax.Array
+    initial_slots: jax.Array
+    data: FlightArrays
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """How members are evaluated (static: a new one is a new compilation).
+
+    - `model`, `integrator`: the equations and their integration.
+    - `shared_steps`: when members are evaluated side by side, integrate all their
+      flights as one ODE (requires identical stations for every flight).
+    - `jacobian`: ``"forward"`` (forward-mode sensitivities) or a relative step
+      ``h`` for one-sided finite differences (``dtheta = h |theta|``, ``h`` at 0),
+      the approach the paper abandoned, for the robustness benchmark.
+    """
+
+    model: Model
+    integrator: Integrator
+    shared_steps: bool = False
+    jacobian: str | float = "forward"
+
+
+# -- flights ----------------------------------------------------------------------------
+
+
+class _Frozen(diffrax.AbstractAdaptiveSolver):
+    """A solver whose step fails a flight (its row of the stacked state) that is past
+    its blow-up limit or non-finite at the end of the step: the row becomes ``inf``
+    with zero error, so that it never sets the shared step size again.
+
+    Checked once per step, on the step's result (checking each stage's derivatives
+    cost half of a 64-flight evaluation's time).
+    """
+
+    solver: diffrax.AbstractSolver
+    alive: Callable = eqx.field(static=True)  # (n, n_states) -> (n,) bool
+
+    def __init__(self, solver, alive):
+        if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
+            # What diffeqsolve does for forward mode, which it cannot see through us.
+            solver = eqx.tree_at(lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None)
+        self.solver, self.alive = solver, alive
+
+    @property
+    def term_structure(self):
+        return self.solver.term_structure
+
+    @property
+    def interpolation_cls(self):
+        return self.solver.interpolation_cls
+
+    def order(self, terms):
+        return self.solver.order(terms)
+
+    def error_order(self, terms):
+        return self.solver.error_order(terms)
+
+    def init(self, terms, t0, t1, y0, args):
+        return self.solver.init(terms, t0, t1, y0, args)
+
+    def func(self, terms, t0, y0, args):
+        return self.solver.func(terms, t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        y1, error, dense, solver_state, result = self.solver.step(terms, t0, t1, y0, args, solver_state, made_jump)
+        ok = self.alive(y1)[:, None]
+        return jnp.where(ok, y1, jnp.inf), jnp.where(ok, error, 0.0), dense, solver_state, result
+
+
+def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines):
+    """All flights (leading axis n) integrated as one ODE on common stations `x`.
+
+    Step-size control uses the largest per-flight RMS error, so each flight is
+    integrated at least as accurately as alone; a flight that blows up (non-finite,
+    or past `blow_up_limit`) fails alone (`_Frozen`). Returns ``(observed (n, S, C),
+    whole)``: observed ``inf`` for a failed flight, `whole` False when the
+    integration as a whole failed (its step budget).
+    """
+    def one_rhs(s, y, c, k, kn, sp):
+        return flight_functions(model, c, k, kn, sp)[0](s, y)
+
+    bounded, limits = blow_up_limit(model, integrator, initial)
+
+    def alive(ys):  # (n, ..., n_states) -> (n,)
+        size = jnp.where(bounded, jnp.abs(ys), 0.0).reshape(ys.shape[0], -1)
+        return jnp.all(jnp.isfinite(ys).reshape(ys.shape[0], -1), axis=1) & (jnp.max(size, axis=1) < limits)
+
+    def rhs(s, ys, args):
+        return jax.vmap(one_rhs, in_axes=(None, 0, 0, 0, 0, 0))(s, ys, coefficients, constants, knots, splines)
+
+    def worst_flight(error):  # error: (n, n_states), already scaled by atol + rtol |y|
+        error = jnp.where(jnp.isfinite(error), error, 0.0)
+        return jnp.max(jnp.sqrt(jnp.mean(error**2, axis=1)))
+
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(rhs),
+        _Frozen(integrator.solver, alive),
+        t0=0.0,
+        t1=x[-1],
+        dt0=None,
+        y0=initial,
+        saveat=diffrax.SaveAt(ts=x),
+        stepsize_controller=diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol, norm=worst_flight),
+        adjoint=diffrax.ForwardMode(),
+        max_steps=integrator.max_steps,
+        throw=False,
+    )
+    ys = jnp.swapaxes(solution.ys, 0, 1)  # (n, S, n_states)
+
+    def observe(s, y, c, k, kn, sp):
+        return flight_functions(model, c, k, kn, sp)[1](s, y)
+
+    per_station = jax.vmap(observe, in_axes=(0, 0, None, None, None, None))
+    observed = jax.vmap(per_station, in_axes=(None, 0, 0, 0, 0, 0))(x, ys, coefficients, constants, knots, splines)
+    whole = solution.result == diffrax.RESULTS.successful
+    flight_ok = whole & alive(ys) & jnp.all(jnp.isfinite(observed), axis=(1, 2))
+    return jnp.where(flight_ok[:, None, None], observed, jnp.inf), whole
+
+
+def _observed(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
+    """``(observed (n, S, C), whole)`` of n flights at their local unknowns ``(n, K)``
+    (coefficients then initial states)."""
+    model, integrator = evaluation.model, evaluation.integrator
+    n_coef = len(model.coefficients)
+    coefficients, initial = local[:, :n_coef], local[:, n_coef:]
+    if shared:
+        return _solve_shared(model, integrator, coefficients, initial, data.x[0], data.constants, data.knots,
+                             data.splines)
+
+    def one(c, y0, x, k, kn, sp):
+        return solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]
+
+    observed = over_flights(one, coefficients, initial, data.x, data.constants, data.knots, data.splines)
+    return observed, jnp.asarray(True)
+
+
+def _flight_jacobians(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
+    """``(observed (n, S, C), d observed / d local (n, S, C, K), whole)`` of n flights.
+
+    Forward mode: tangent j perturbs local unknown j of every flight at once; flights
+    do not interact (with shared steps they share only the step sequence), so this
+    gives every flight's own Jacobian with K tangents in all.
+    """
+    k = local.shape[1]
+    if evaluation.jacobian == "forward" and not shared:
+        # Each flight differentiated alone (vmap of jacfwd over its own few tangents).
+        model, integrator = evaluation.model, evaluation.integrator
+        n_coef = len(model.coefficients)
+
+        def one(v, x, constants, knots, splines):
+            def observed(v):
+                out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines)[1]
+                return out, out
+
+            return jax.jacfwd(observed, has_aux=True)(v)
+
+        jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines)
+        return observed, jacobian, jnp.asarray(True)
+    if evaluation.jacobian == "forward":
+        def shifted(d):
+            observed, whole = _observed(evaluation, local + d, data, shared)
+            return observed, (observed, whole)
+
+        jacobian, (observed, whole) = jax.jacfwd(shifted, has_aux=True)(jnp.zeros(k, local.dtype))
+        return observed, jacobian, whole
+    step = float(evaluation.jacobian) * jnp.where(local != 0, jnp.abs(local), 1.0)  # (n, K)
+    observed, whole = _observed(evaluation, local, data, shared)
+
+    def column(j):
+        moved, whole_j = _observed(evaluation, local + jax.nn.one_hot(j, k, dtype=local.dtype) * step, data, shared)
+        return (moved - observed) / step[:, j, None, None], whole_j
+
+    columns, wholes = jax.lax.map(column, jnp.arange(k))
+    return observed, jnp.moveaxis(columns, 0, -1), whole & jnp.all(wholes)
+
+
+def _flights(evaluation: Evaluation, local, data: FlightArrays):
+    """`_flight_jacobians`; with shared steps, an integration that fails as a whole
+    (its step budget) is redone flight by flight, so that the failure stays with the
+    flight that caused it."""
+    if not evaluation.shared_steps:
+        return _flight_jacobians(evaluation, local, data, False)[:2]
+    shared = _flight_jacobians(evaluation, local, data, True)
+    return jax.lax.cond(shared[2], lambda: shared[:2], lambda: _flight_jacobians(evaluation, local, data, False)[:2])
+
+
+# -- members -----------------------------------------------------------------------------
+
+
+def _local(theta, fixed, coefficient_slots, initial_slots):
+    """Every flight's local unknowns ``(F, K)`` and their slots ``(F, K)``."""
+    full = jnp.concatenate([theta, fixed])
+    slots = jnp.concatenate([coefficient_slots, initial_slots], axis=1)
+    return full[slots], slots
+
+
+def _placed(theta, slots, data: FlightArrays, observed, local_jacobian):
+    """``(r (m,), J (m, p))`` of one member from its flights' observations and local
+    Jacobians: column p collects every local derivative whose slot is p (slots >= p
+    index fixed values and fall outside)."""
+    measured = data.mask > 0
+    residuals = jnp.where(measured, data.measured - observed, 0.0).ravel()
+    placement = (slots[:, :, None] == jnp.arange(theta.shape[0])).astype(theta.dtype)  # (F, K, p)
+    local_jacobian = jnp.where(measured[..., None], -local_jacobian, 0.0)
+    jacobian = jnp.einsum("fsck,fkp->fscp", local_jacobian, placement).reshape(residuals.shape[0], -1)
+    return residuals, jacobian
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _members(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_slots, data):
+    """``(r (B, m), J (B, m, p))`` of B members at once: every flight of every member
+    integrated as one batch of flights (with shared steps if `evaluation` says so).
+    Jitted, so that every trace of the corrections' program at these shapes (optimistix's
+    `init` traces the objective for its shapes, its `step` for the values) reuses one
+    trace of the forward-mode integration (~0.7 s for four flights)."""
+    local, slots = jax.vmap(_local)(theta, fixed, coefficient_slots, initial_slots)  # (B, F, K)
+    b, f = local.shape[:2]
+    flat = jax.tree.map(lambda a: a.reshape((b * f,) + a.shape[2:]), (local, data))
+    observed, local_jacobian = _flights(evaluation, *flat)
+    observed = observed.reshape((b, f) + observed.shape[1:])
+    local_jacobian = local_jacobian.reshape((b, f) + local_jacobian.shape[1:])
+    return jax.vmap(_placed)(theta, slots, data, observed, local_jacobian)
+
+
+@functools.lru_cache(maxsize=None)
+def evaluator(evaluation: Evaluation):
+    """``f(theta, fixed, coefficient_slots, initial_slots, data) -> (r, J)`` of one
+    member (`J` with respect to theta), with a `custom_vmap` rule that evaluates a
+    batch of members as one batch of flights (`_members`; one member is a batch of
+    one, so that both share a trace)."""
+
+    @custom_vmap
+    def evaluate(*member):
+        return jax.tree.map(lambda a: a[0], _members(evaluation, *(jax.tree.map(lambda a: a[None], member))))
+
+    @evaluate.def_vmap
+    def _batched(axis_size, in_batched, *member):
+        def batched(value, is_batched):
+            return value if is_batched else jnp.broadcast_to(value, (axis_size,) + value.shape)
+
+        return _members(evaluation, *jax.tree.map(batched, member, tuple(in_batched))), (True, True)
+
+    return evaluate
+
+
+# -- the objective of the corrections ---------------------------------------------------------
+
+
+class Frame(eqx.Module):
+    """Where a member is evaluated: theta = `start` + `scale` * u."""
+
+    start: jax.Array  # (p,)
+    scale: jax.Array  # (p,)
+    member: Member
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _scaled(evaluation: Evaluation, u, frame: Frame):
+    """``(r, dr/du)`` at u; the Jacobian is an output (for the solver's `aux`), not
+    differentiated."""
+    return _scaled_evaluation(evaluation, u, frame)
+
+
+def _scaled_evaluation(evaluation, u, frame):
+    m = frame.member
+    theta = frame.start + frame.scale * u
+    residuals, jacobian = evaluator(evaluation)(theta, m.fixed, m.coefficient_slots, m.initial_slots, m.data)
+    return residuals, jacobian * frame.scale
+
+
+@_scaled.defjvp
+def _scaled_jvp(evaluation, primals, tangents):
+    u, frame = primals
+    du, _ = tangents
+    residuals, jacobian = _scaled_evaluation(evaluation, u, frame)
+    return (residuals, jacobian), (jacobian @ du, jnp.zeros_like(jacobian))
+
+
+class Objective(eqx.Module):
+    """``(u, frame) -> (r, (r, dr/du))``: the residuals optimistix minimises, with the
+    residuals and Jacobian at u as `aux`."""
+
+    evaluation: Evaluation = eqx.field(static=True)
+
+    def __call__(self, u, frame: Frame):
+        residuals, jacobian = _scaled(self.evaluation, u, frame)
+        return residuals, (residuals, jacobian)
+
+
+@eqx.filter_jit
+def residuals_and_jacobian(evaluation: Evaluation, theta, member: Member):
+    """``(r, dr/dtheta)`` of one member at theta (compiled once per shape)."""
+    return evaluator(evaluation)(theta, member.fixed, member.coefficient_slots, member.initial_slots, member.data)
+
+
+@eqx.filter_jit
+def observed(evaluation: Evaluation, theta, member: Member):
+    """Observed channels ``(F, S, C)`` of one member at theta (``inf`` for a flight
+    whose integration failed): one integration, no tangents."""
+    local, _ = _local(theta, member.fixed, member.coefficient_slots, member.initial_slots)
+    return _observed(evaluation, local, member.data, False)[0]

@@ -1,0 +1,162 @@
+"""The numerical policy of every fit: one place for each decision.
+
+`fit`, `fit_batch` and `diagnose` all run the differential corrections of
+`freeflight._corrections` with what this module says: the optimistix solver of
+each name and the order ``"auto"`` tries them in, when the corrections end, how
+the unknowns are scaled, how many start candidates a member may bring, and when
+the data do not determine a combination of unknowns. Change a number here and
+every caller follows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+
+#: Termination of the corrections (optimistix's Cauchy criterion, max norm), on the
+#: scaled unknowns and on the residuals. A unit change of a scaled unknown moves the
+#: residuals by about one unit of the channels (root sum of squares), so 1e-5 stops
+#: when the corrections are a few millionths of a typical standard error (measured:
+#: coefficients within 4e-7 relative of a 1e-8 fit, in a third of the iterations).
+RTOL = 1e-5
+ATOL = 1e-5
+
+#: The corrections also end (converged) once the full Gauss-Newton correction from
+#: the current point would lower the sum of squares by less than ``NOISE_FLOOR *
+#: rtol`` of it (`rtol`: the integrator's): the integration's own noise in the sum
+#: of squares, where a trial step's outcome is noise. Such a correction is worth
+#: under ``sqrt(NOISE_FLOOR * rtol * (n - p))`` standard errors (0.004 for one
+#: 24-station flight, 0.009 for the four Gemini flights at rtol 1e-6). Without it,
+#: the fit of one B1 flight spent 15 of its 29 steps rejecting noise. (Measured: 0.1
+#: stops single fits a step earlier or later; members integrated with shared steps,
+#: whose company changes their step sequence, carry ~1e-6 relative noise and
+#: stalled in 4 of 256 fits at 0.1, none at 1.)
+NOISE_FLOOR = 1.0
+
+#: A member whose last `STALLED` trial steps were all rejected has stopped making
+#: progress (Levenberg-Marquardt's trust region shrunk by 4^10, or a line search
+#: halved ten times): integration noise hides the way on. It has converged to the
+#: resolution of its integration if the Gauss-Newton correction still to come is
+#: worth at most `RESOLUTION` standard errors (``sqrt(gain / sd^2)``); else it ends
+#: as ``"stalled"``. Measured on 128 shared-step flights: the two that stalled were
+#: 0.005 and 0.007 standard errors from their single fits' minima.
+STALLED = 10
+RESOLUTION = 0.01
+
+#: Solver steps a fit may take by default (candidate evaluations not counted).
+MAX_ITERATIONS = 100
+
+#: Start candidates per member in one compiled solve: a member with fewer has the
+#: rest padded (never evaluated), so that one program serves every call.
+CANDIDATES = 4
+
+#: Singular values of the column-normalised Jacobian below this fraction of the
+#: largest mark a combination of unknowns the data cannot determine.
+RANK_TOLERANCE = 1e-9
+
+
+def _silent(**fields):
+    """No iteration log (optimistix's ``verbose``)."""
+
+
+class TrustRegion(optx.ClassicalTrustRegion):
+    """Levenberg-Marquardt's trust region: `optx.ClassicalTrustRegion` widened
+    tenfold after a step whose actual reduction is at least 3/4 of the predicted
+    one (optimistix's default: 3.5x above 0.99), shrunk fourfold below 1/100, and
+    also accepting a step whose actual and predicted changes of the sum of squares
+    are both below `negligible` of it (MINPACK's ``ftol`` test).
+
+    Measured on the Gemini problem: from the data-based start 10 iterations instead
+    of 21; from 40 random starts 20% off, the same 36 reach the minimum, in a median
+    11 iterations instead of 15. At the minimum the next correction is ~1e-11 and its
+    actual change pure rounding (~1e-14 relative), which fails the ratio test half
+    the time (14 rejected steps in a row were seen); accepted, its negligible step
+    meets the termination test at once. A step this small is worth under ~1e-4
+    standard errors.
+    """
+
+    negligible: float = 1e-10
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
+        f = f_info.as_min()
+        predicted = self.predict_reduction(jax.tree.map(jnp.subtract, y_eval, y), f_info)
+        negligible = (jnp.abs(f_eval_info.as_min() - f) <= self.negligible * f) & (-predicted <= self.negligible * f)
+        return step_size, accept | negligible, result, new_state
+
+
+class DampedGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton corrections with a backtracking (Armijo) line search.
+
+    The paper's full Gauss-Newton step is tried first at every iteration; if it does
+    not reduce the sum of squares enough, or its integration fails, it is halved
+    until it does. Assembled from optimistix parts: `NewtonDescent` (by SVD, so that
+    an unknown with a zero Jacobian column stays where it is) + `BacktrackingArmijo`.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
+    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo(decrease_factor=0.5, slope=0.1)
+    verbose: Callable = _silent
+
+
+#: What ``solver="auto"`` runs: Levenberg-Marquardt (Gauss-Newton corrections inside
+#: a trust region, so that a trial point whose integration fails or that raises the
+#: sum of squares is a rejected step, never a result), then, for a member it did not
+#: bring to convergence, damped Gauss-Newton from the same start. Measured (B1, case
+#: 1): from starts 20-30% off the damped Gauss-Newton alone sometimes settles in a
+#: wrong minimum where Levenberg-Marquardt reaches the right one.
+AUTO = ("levenberg-marquardt", "damped-gauss-newton")
+
+#: Every solver name a fit accepts.
+SOLVERS = ("auto", "levenberg-marquardt", "damped-gauss-newton", "gauss-newton")
+
+
+def solver(name: str) -> optx.AbstractLeastSquaresSolver:
+    """The optimistix solver called `name` (one of `SOLVERS` but ``"auto"``), with
+    this module's tolerances; ``"gauss-newton"`` is the paper's plain, undamped
+    correction.
+
+    Scalar array fields (optimistix's `LearningRate` holds one) are plain floats
+    here: a program closing over a JAX array was dispatched, from its second call
+    on, without that constant among its arguments (jax 0.10.2: "Execution supplied
+    51 arguments but compiled program expected 55")."""
+    with jax.ensure_compile_time_eval():  # concrete even when first asked for inside a trace
+        return _solver(name)
+
+
+def _solver(name):
+    if name == "levenberg-marquardt":
+        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL), TRUST_REGION)
+    elif name == "damped-gauss-newton":
+        chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL)
+    elif name == "gauss-newton":
+        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=lx.SVD())
+    else:
+        raise ValueError(f"unknown solver {name!r}; use one of {', '.join(SOLVERS)}")
+    return jax.tree.map(lambda leaf: float(leaf) if eqx.is_array(leaf) and leaf.ndim == 0 else leaf, chosen)
+
+
+def attempts(name: str) -> tuple[str, ...]:
+    """The solvers a fit with ``solver=name`` tries, in order."""
+    return AUTO if name == "auto" else (name,)
+
+
+TRUST_REGION = TrustRegion(high_cutoff=0.75, high_constant=10.0)
+
+
+def column_scale(jacobian):
+    """``1 / ||column||`` of a Jacobian ``(..., m, p)``: the change of each unknown
+    that moves the residuals by one unit (1 where a column is zero or not finite).
+    The corrections work on unknowns scaled by it, so that a coefficient of 1e-5
+    and an angle of 10 degrees are treated alike."""
+    norms = jnp.linalg.norm(jacobian, axis=-2)
+    usable = jnp.isfinite(norms) & (norms > 0)
+    return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)
