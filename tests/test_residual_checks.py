@@ -1,7 +1,8 @@
 """Residual checks and the distribution tails behind them.
 
-The tails (written with `math` only, SciPy is not a dependency) are pinned to
-`scipy.special` / `scipy.stats`. Each check is fed synthetic residuals with the
+The tails (`freeflight._diagnose.stats`, built on `scipy.special`; `test_stats_table.py`
+pins them to the values of the hand-written code they replaced) are checked against
+`scipy.special` / `scipy.stats` as used directly. Each check is fed synthetic residuals with the
 structure it looks for (it must fire, and say which way) and pure noise (its p-values
 must be calibrated: about 5% below 0.05).
 """

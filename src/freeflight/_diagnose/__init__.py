@@ -6,7 +6,7 @@
 - `batch`: candidates refitted together in vmapped batches;
 - `search`: `diagnose`, the acceptance rule and the rounds;
 - `findings`: the `Finding` and `Diagnosis` records;
-- `stats`: F, t, chi-square tails without SciPy.
+- `stats`: F, t, chi-square and normal tails (from `scipy.special`).
 """
 
 from .checks import residual_checks as residual_checks

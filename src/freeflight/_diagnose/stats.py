@@ -1,140 +1,93 @@
-"""Distribution tails for the diagnosis tests, written with `math` only.
+"""Distribution tails for the diagnosis tests, from `scipy.special`.
 
-SciPy is not a dependency of freeflight, so the survival functions that the F-test,
-t-tests and Ljung-Box statistic need are computed here from the two classic special
-functions (Numerical Recipes, 3rd ed., sections 6.2 and 6.4):
+The F-test, the t-tests and the Ljung-Box statistic need survival functions
+``P(X > statistic)``; they come from the regularized incomplete beta function
+``I_x(a, b)`` (`scipy.special.betainc`, its complement `betaincc`) and the upper
+regularized incomplete gamma function ``Q(a, x)`` (`gammaincc`, `chdtrc`).
 
-- the regularized incomplete gamma function ``P(a, x)``, ``Q(a, x) = 1 - P(a, x)``,
-  by its series for ``x < a + 1`` and by a Lentz continued fraction otherwise;
-- the regularized incomplete beta function ``I_x(a, b)``, by its continued fraction
-  (Lentz), using ``I_x(a, b) = 1 - I_{1-x}(b, a)`` where the fraction converges slowly.
+SciPy's own `fdtrc` and `stdtr` form ``x = dfd / (dfd + dfn F)`` (or ``dof / (dof +
+t^2)``), which rounds to 1 for tiny statistics: ``P(F > 1e-12)`` with (1, 1e5) degrees
+of freedom comes out 1.0 instead of 0.9999992, ``P(T > -1e-8)`` with one degree of
+freedom 1.5e-9 off. `_beta_tail` therefore passes whichever of ``x`` and ``1 - x`` is
+below 1/2 (both are formed without cancellation) and computes the smaller of the tail
+and its complement directly; on the grid of `tests/stats_table.py` the results are
+within 1e-13 relative of a 70-digit reference.
 
-Both are accurate to ~1e-14 relative where the tail is above ~1e-300; the tests pin
-them to `scipy.special` / `scipy.stats`.
+SciPy is imported on first use, so that ``import freeflight`` does not load it.
+All functions take and return Python floats; the degrees of freedom may be non-integer.
 """
 
 from __future__ import annotations
 
 import math
 
-_EPS = 1e-15
-_TINY = 1e-300
-_MAX_TERMS = 10_000
+
+def _special():
+    from scipy import special  # deferred: scipy.special adds ~0.2 s to import freeflight
+
+    return special
 
 
 def regularized_gamma_q(a: float, x: float) -> float:
-    """``Q(a, x) = Gamma(a, x) / Gamma(a)``, the upper regularized incomplete gamma."""
+    """``Q(a, x) = Gamma(a, x) / Gamma(a)``, the upper regularized incomplete gamma.
+
+    **Arguments:** `a` > 0 (ValueError otherwise); `x`, where ``x <= 0`` gives 1.
+    """
     if a <= 0:
         raise ValueError(f"regularized_gamma_q: a = {a} must be positive")
     if x <= 0:
         return 1.0
-    if math.isinf(x):
-        return 0.0
-    if x < a + 1.0:
-        return max(0.0, 1.0 - _gamma_series(a, x))
-    return _gamma_fraction(a, x)
-
-
-def _gamma_prefactor(a, x):
-    return math.exp(-x + a * math.log(x) - math.lgamma(a))
-
-
-def _gamma_series(a, x):
-    """P(a, x) by its power series (converges fast for x < a + 1)."""
-    term = total = 1.0 / a
-    denominator = a
-    for _ in range(_MAX_TERMS):
-        denominator += 1.0
-        term *= x / denominator
-        total += term
-        if abs(term) < abs(total) * _EPS:
-            break
-    return total * _gamma_prefactor(a, x)
-
-
-def _gamma_fraction(a, x):
-    """Q(a, x) by the continued fraction 1/(x+1-a-) 1(1-a)/(x+3-a-) ... (modified Lentz)."""
-    b = x + 1.0 - a
-    c = 1.0 / _TINY
-    d = 1.0 / b
-    h = d
-    for i in range(1, _MAX_TERMS):
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = _TINY if abs(d) < _TINY else d
-        c = b + an / c
-        c = _TINY if abs(c) < _TINY else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < _EPS:
-            break
-    return h * _gamma_prefactor(a, x)
+    return float(_special().gammaincc(a, x))
 
 
 def regularized_beta(x: float, a: float, b: float) -> float:
-    """``I_x(a, b)``, the regularized incomplete beta function, 0 <= x <= 1."""
+    """``I_x(a, b)``, the regularized incomplete beta function.
+
+    **Arguments:** `x`, clipped to [0, 1]; `a`, `b` > 0 (ValueError otherwise).
+    """
     if a <= 0 or b <= 0:
         raise ValueError(f"regularized_beta: a = {a}, b = {b} must be positive")
     if x <= 0:
         return 0.0
     if x >= 1:
         return 1.0
-    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    # The fraction converges quickly for x < (a + 1) / (a + b + 2); use symmetry otherwise.
-    if x < (a + 1.0) / (a + b + 2.0):
-        return math.exp(log_front) * _beta_fraction(x, a, b) / a
-    return 1.0 - math.exp(log_front) * _beta_fraction(1.0 - x, b, a) / b
+    return float(_special().betainc(a, b, x))
 
 
-def _beta_fraction(x, a, b):
-    """The continued fraction of I_x(a, b) (Numerical Recipes `betacf`, modified Lentz)."""
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c = 1.0
-    d = 1.0 - qab * x / qap
-    d = _TINY if abs(d) < _TINY else d
-    d = 1.0 / d
-    h = d
-    for m in range(1, _MAX_TERMS):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = _TINY if abs(d) < _TINY else d
-        c = 1.0 + aa / c
-        c = _TINY if abs(c) < _TINY else c
-        d = 1.0 / d
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = _TINY if abs(d) < _TINY else d
-        c = 1.0 + aa / c
-        c = _TINY if abs(c) < _TINY else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < _EPS:
-            break
-    return h
+def _beta_tail(z: float, w: float, a: float, b: float) -> float:
+    """``1 - I_z(a, b) = I_w(b, a)``, given both ``z`` and ``w = 1 - z`` (each accurate).
+
+    The argument below 1/2 is the one passed on, and the smaller of ``I`` and ``1 - I``
+    is the one SciPy computes: `betaincc` loses digits near ``z = 0`` (2e-12 relative at
+    ``z = 1e-16``), where ``1 - betainc`` is exact to rounding.
+    """
+    special = _special()
+    if z > w:
+        return float(special.betainc(b, a, w))
+    lower = float(special.betainc(a, b, z))
+    return 1.0 - lower if lower < 0.5 else float(special.betaincc(a, b, z))
 
 
 def normal_sf(z: float) -> float:
     """``P(Z > z)`` for a standard normal Z."""
-    return 0.5 * math.erfc(z / math.sqrt(2.0))
+    return 0.5 * math.erfc(z / math.sqrt(2.0))  # erfc keeps the relative accuracy of the far tail
 
 
 def chi2_sf(statistic: float, dof: float) -> float:
     """``P(X > statistic)`` for X chi-square with `dof` degrees of freedom."""
-    return regularized_gamma_q(0.5 * dof, 0.5 * statistic)
+    if statistic <= 0:
+        return 1.0
+    return float(_special().chdtrc(dof, statistic))
 
 
 def f_sf(statistic: float, dfn: float, dfd: float) -> float:
     """``P(F > statistic)`` for F with (`dfn`, `dfd`) degrees of freedom."""
     if statistic <= 0:
         return 1.0
-    if math.isinf(statistic):
+    scaled = dfn * statistic
+    if math.isinf(scaled):
         return 0.0
-    return regularized_beta(dfd / (dfd + dfn * statistic), 0.5 * dfd, 0.5 * dfn)
+    return _beta_tail(scaled / (dfd + scaled), dfd / (dfd + scaled), 0.5 * dfn, 0.5 * dfd)
 
 
 def t_sf(statistic: float, dof: float) -> float:
@@ -145,6 +98,7 @@ def t_sf(statistic: float, dof: float) -> float:
 
 def t_two_sided(statistic: float, dof: float) -> float:
     """``P(|T| > |statistic|)`` for Student's T with `dof` degrees of freedom."""
-    if math.isinf(statistic):
+    square = statistic * statistic
+    if math.isinf(square):
         return 0.0
-    return regularized_beta(dof / (dof + statistic * statistic), 0.5 * dof, 0.5)
+    return _beta_tail(square / (dof + square), dof / (dof + square), 0.5, 0.5 * dof)
