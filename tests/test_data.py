@@ -483,3 +483,165 @@ def test_property_row_order_does_not_matter(tmp_path, flights, rnd: random.Rando
 
 def test_data_error_is_freeflight_error():
     assert issubclass(DataError, FreeflightError)
+
+
+# ---------------------------------------------------------------- strict numbers
+
+# Python's float() reads each of these as a finite number; a data file must not.
+NOT_ASCII_NUMBERS = ["5_0", "1_000.5", "1e1_0", "\u0665\u0660", "\u06f5", "\uff15\uff10", "\uff11.5", "1\u0660"]
+
+
+@pytest.mark.parametrize("value", NOT_ASCII_NUMBERS)
+@pytest.mark.parametrize("column", ["x", "alpha"])
+def test_read_refuses_numbers_float_takes_beyond_ascii(tmp_path, value, column):
+    assert math.isfinite(float(value))
+    row = {"x": "1", "alpha": "2"} | {column: value}
+    text = f"flight,x,alpha\nrun1,0,1\nrun1,{row['x']},{row['alpha']}\n"
+    with pytest.raises(DataError, match=rf"data\.csv, row 3, column '{column}': '.+' is not a number \(digits must be ASCII") as err:
+        read_flights(write_text(tmp_path, text))
+    assert value in str(err.value) and "\n" not in str(err.value)
+
+
+def test_read_takes_every_ascii_form_float_takes(tmp_path):
+    cells = ["1", "-2.5", "+.5", "5.", "1e3", "1E-3", "-0", "0x0".replace("x", ""), " 7 ", "NaN", "-nan", "na"]
+    text = "flight,x,alpha\n" + "".join(f"run1,{i},{cell}\n" for i, cell in enumerate(cells))
+    alpha = read_flights(write_text(tmp_path, text))[0].channel("alpha")
+    expected = [1.0, -2.5, 0.5, 5.0, 1e3, 1e-3, -0.0, 0.0, 7.0, np.nan, np.nan, np.nan]
+    assert np.array_equal(alpha, expected, equal_nan=True) and np.signbit(alpha[6])
+
+
+# ---------------------------------------------------------------- other column names, DataFrames
+
+pd = pytest.importorskip("pandas")
+
+RANGE = "shot,range,alpha,Ix_Iy\ns2,10,2.5,\ns1,0,1.5,0.1\ns1,20,,0.1\ns2,0,1e-3,\n"
+SHOT_RANGE = {"flight": "shot", "x": "range"}
+
+
+def range_frame(**changes):
+    columns = {"shot": ["s2", "s1", "s1", "s2"], "range": [10.0, 0.0, 20.0, 0.0],
+               "alpha": [2.5, 1.5, np.nan, 1e-3], "Ix_Iy": [np.nan, 0.1, 0.1, np.nan]}
+    return pd.DataFrame(columns | changes)
+
+
+def test_read_csv_with_other_column_names(tmp_path):
+    fl = read_flights(write_text(tmp_path, RANGE), **SHOT_RANGE)
+    assert fl.names == ("s2", "s1") and fl["s1"].x.tolist() == [0, 20] and list(fl[0].columns) == ["alpha", "Ix_Iy"]
+    assert fl["s2"].channel("alpha").tolist() == [1e-3, 2.5] and fl["s1"].constant("Ix_Iy") == 0.1
+
+
+@pytest.mark.parametrize(
+    "text, names, match",
+    [(RANGE, {}, r"data\.csv: missing required column 'flight' \(columns: shot, range, alpha, Ix_Iy\)$"),
+     (RANGE, {"flight": "shot"}, r"data\.csv: missing required column 'x' \(columns: shot, range, alpha, Ix_Iy\)$"),
+     (RANGE.replace("s1,20,", "s1,far,"), SHOT_RANGE, r"data\.csv, row 4, column 'range': 'far' is not a number$"),
+     (RANGE.replace("s1,0,", ",0,"), SHOT_RANGE, r"data\.csv, row 3, column 'shot': empty flight name$"),
+     ("shot,range,x\ns1,0,1\n", SHOT_RANGE, r"data\.csv: column 3 name 'x' is reserved \(stations are column 'range'\)$"),
+     ("shot,range,flight\ns1,0,1\n", SHOT_RANGE, r"data\.csv: column 3 name 'flight' is reserved \(flight names are column 'shot'\)$"),
+     ("shot,range,alpha\ns1,0,1\ns1,0,2\n", SHOT_RANGE, r"data\.csv, flight 's1': station x = 0\.0 appears twice \(rows 2 and 3\)$")],
+)
+def test_read_csv_with_other_column_names_names_them_in_errors(tmp_path, text, names, match):
+    with pytest.raises(DataError, match=match):
+        read_flights(write_text(tmp_path, text), **names)
+
+
+@pytest.mark.parametrize("names", [{"flight": "x"}, {"x": ""}, {"flight": 3}])
+def test_read_column_names_must_be_two_different_names(tmp_path, names):
+    with pytest.raises(DataError, match="must name two different columns"):
+        read_flights(write_text(tmp_path, GOOD), **names)
+
+
+def test_read_dataframe_is_read_as_the_file_is(tmp_path):
+    fl = read_flights(range_frame(), flight="shot", x="range")
+    assert fl.source is None
+    assert_same_flights(fl, read_flights(write_text(tmp_path, RANGE), flight="shot", x="range"))
+    default = range_frame().rename(columns={"shot": "flight", "range": "x"})
+    assert_same_flights(read_flights(default), fl)
+    assert_same_flights(as_flights(default), fl)
+
+
+def test_read_dataframe_of_text_cells_parses_them_as_a_file():
+    frame = range_frame(range=["10", " 0 ", "2e1", "0"], alpha=["2.5", "1.5", "", "1e-3"], Ix_Iy=["NA", "0.1", "0.1", None])
+    assert_same_flights(read_flights(frame, flight="shot", x="range"), read_flights(range_frame(), flight="shot", x="range"))
+
+
+def test_read_dataframe_nullable_and_mixed_columns():
+    frame = pd.DataFrame({"flight": pd.array([7, 7, 8], dtype="Int64"), "x": pd.array([0, 1, 0], dtype="Int64"),
+                          "alpha": pd.array([1.5, None, 2.0], dtype="Float64"),
+                          "beta": pd.Series([np.float32(0.5), 2, None], dtype=object)})
+    fl = read_flights(frame)
+    assert fl.names == ("7", "8") and fl["7"].x.tolist() == [0.0, 1.0]
+    assert np.array_equal(fl["7"].channel("alpha"), [1.5, np.nan], equal_nan=True)
+    assert np.array_equal(fl["7"].channel("beta"), [0.5, 2.0]) and np.isnan(fl["8"].channel("beta")).all()
+
+
+def test_read_dataframe_round_trip_exact():
+    n = len(AWKWARD)
+    a = Flight("run1", np.arange(n) * 0.1, {"alpha": AWKWARD, "t": [np.nan, *AWKWARD[1:]]})
+    rows = pd.DataFrame({"flight": "run1", "x": a.x, **a.columns})
+    assert_same_flights(read_flights(rows.iloc[::-1]), Flights([a]))
+    as_text = pd.DataFrame({"flight": "run1", **{k: ["" if math.isnan(v) else repr(float(v)) for v in values]
+                                                 for k, values in {"x": a.x, **a.columns}.items()}})
+    assert_same_flights(read_flights(as_text), Flights([a]))
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [({"alpha": ["2.5", "1.5", "abc", "x"]}, r"^DataFrame, index 'c', column 'alpha': 'abc' is not a number$"),
+     ({"alpha": [2.5, 1.5, np.inf, 1.0]}, r"^DataFrame, index 'c', column 'alpha': infinite value 'inf'$"),
+     ({"alpha": [2.5, "1.5", -np.inf, 1.0]}, r"^DataFrame, index 'c', column 'alpha': infinite value '-inf'$"),
+     ({"alpha": ["2.5", "1.5", "\u0665", 1.0]}, r"^DataFrame, index 'c', column 'alpha': '\u0665' is not a number \(digits"),
+     ({"range": [10.0, 0.0, np.nan, 0.0]}, r"^DataFrame, index 'c', column 'range': value is missing; x must be given$"),
+     ({"range": ["10", "0", None, "0"]}, r"^DataFrame, index 'c', column 'range': value is missing; x must be given$"),
+     ({"range": [10.0, 0.0, 0.0, 0.0]}, r"^DataFrame, flight 's1': station x = 0\.0 appears twice \(index 'b' and 'c'\)$"),
+     ({"alpha": [True, False, True, False]}, r"^DataFrame, index 'a', column 'alpha': a bool is not a number$"),
+     ({"alpha": [2.5, 1.5, [1.0], 1.0]}, r"^DataFrame, index 'c', column 'alpha': a list is not a number$"),
+     ({"shot": ["s2", "s1", "s,1", "s2"]}, r"^DataFrame, index 'c', column 'shot': flight name 's,1' contains ','$"),
+     ({"shot": ["s2", "s1", None, "s2"]}, r"^DataFrame, index 'c', column 'shot': empty flight name$"),
+     ({"shot": ["s2", "s1", 1.5, "s2"]}, r"^DataFrame, index 'c', column 'shot': flight name must be a str, not float$"),
+     # the first problem in row order: row 'b' (x) comes before row 'c' (flight, alpha)
+     ({"shot": ["s2", "s1", "", "s2"], "range": [10.0, np.inf, 0.0, 0.0], "alpha": [1, 2, "?", 4]},
+      r"^DataFrame, index 'b', column 'range': infinite value 'inf'$"),
+     ({"shot": ["s2", "s1", "", "s2"], "alpha": [1, 2, "?", 4]}, r"^DataFrame, index 'c', column 'shot': empty flight name$")],
+)
+def test_read_dataframe_errors_name_the_index_label_and_column(changes, match):
+    frame = range_frame(**changes).set_axis(["a", "b", "c", "d"])
+    with pytest.raises(DataError, match=match):
+        read_flights(frame, flight="shot", x="range")
+
+
+def test_read_dataframe_header_errors():
+    with pytest.raises(DataError, match=r"^DataFrame: missing required column 'x' \(columns: shot, range, alpha, Ix_Iy\)$"):
+        read_flights(range_frame(), flight="shot")
+    with pytest.raises(DataError, match=r"^DataFrame: missing required column 'shot' .*the index has it: pass frame\.reset_index\(\)$"):
+        read_flights(range_frame().set_index("shot"), flight="shot", x="range")
+    with pytest.raises(DataError, match=r"^DataFrame: column 'alpha' appears twice in the header$"):
+        read_flights(range_frame().set_axis(["shot", "range", "alpha", "alpha"], axis=1), flight="shot", x="range")
+    with pytest.raises(DataError, match=r"^DataFrame: column 4 name 0 is not an identifier$"):
+        read_flights(range_frame().set_axis(["shot", "range", "alpha", 0], axis=1), flight="shot", x="range")
+    with pytest.raises(DataError, match=r"^DataFrame: no data rows$"):
+        read_flights(range_frame().iloc[:0], flight="shot", x="range")
+
+
+@pytest.mark.parametrize("source", [42, b"data.csv", [("run1", 0.0)]])
+def test_read_refuses_what_is_neither_a_path_nor_a_dataframe(source):
+    with pytest.raises(DataError, match="read_flights: cannot read"):
+        read_flights(source)
+
+
+CELL = st.one_of(st.text(alphabet="0123456789.e-+naNAIf_ ,\u0665\uff15", max_size=6), st.none(), st.booleans(),
+                 st.integers(-5, 5), st.floats(allow_nan=True, allow_infinity=True), st.just([1.0]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["a", "b", "", 3, None, "c,d"]), CELL, CELL), min_size=0, max_size=6))
+def test_property_dataframe_only_data_errors(rows):
+    frame = pd.DataFrame(rows, columns=["flight", "x", "alpha"], dtype=object) if rows else pd.DataFrame(
+        {"flight": [], "x": [], "alpha": []})
+    try:
+        flights = read_flights(frame)
+    except DataError as exc:
+        assert "\n" not in str(exc)
+        return
+    for f in flights:
+        assert np.isfinite(f.x).all() and (np.diff(f.x) > 0).all() and not np.isinf(f.channel("alpha")).any()

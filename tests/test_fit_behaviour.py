@@ -219,3 +219,13 @@ def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_noise(flights)
     sigma2 = np.sum(residuals**2) / (residuals.size - jacobian.shape[1])
     stderr = np.sqrt(np.diag(np.linalg.inv(jacobian.T @ jacobian)) * sigma2)
     assert np.all(np.abs(correction) <= 1e-2 * stderr)
+
+
+def test_fit_takes_a_dataframe_in_the_long_layout():
+    pd = pytest.importorskip("pandas")
+    flights = gemini_flights(seed=0)
+    # each flight's rows last station first: read_flights sorts them back
+    frame = pd.concat([pd.DataFrame({"flight": f.name, "x": f.x, **f.columns}).iloc[::-1] for f in flights])
+    from_frame = ff.fit("pitch-cubic", frame)
+    assert from_frame.flights.names == flights.names
+    assert from_frame.values == pytest.approx(ff.fit("pitch-cubic", flights).values, rel=1e-12)

@@ -1,34 +1,39 @@
-"""Flight data: `Flight`, `Flights`, and the CSV files they are read from and written to.
+"""Flight data: `Flight`, `Flights`, and the tables they are read from and written to.
 
-A data file is a CSV in *long format*: one row per station, the first line is the
-header. Two columns are required:
+Data come in the *long layout*: one row per station, in a CSV file (the first line is
+the header) or a pandas DataFrame. Two columns are required:
 
 - ``flight``: the name of the flight the row belongs to (non-empty; no ``[``, ``]``,
   ``,``, control characters or surrounding spaces).
 - ``x``: the station along the path (distance or time), finite and unique per flight.
 
-Every other column is numeric and is kept as it is, uninterpreted: a measured channel
-(``alpha``), the optional time ``t``, a per-flight constant (``Ix_Iy``) or a profile
-along the path (``density``). A model decides later what each one means.
+`read_flights(source, flight="shot", x="range")` reads them from columns named
+otherwise. Every other column is numeric and is kept as it is, uninterpreted: a
+measured channel (``alpha``), the optional time ``t``, a per-flight constant
+(``Ix_Iy``) or a profile along the path (``density``). A model decides later what each
+one means.
 
 Conventions:
 
-- Column names are stripped of surrounding spaces and must be Python identifiers; a
-  UTF-8 byte-order mark is accepted. Values are parsed with Python's ``float()``.
+- Column names in a file are stripped of surrounding spaces; those of the data columns
+  must be Python identifiers other than ``flight`` and ``x``. A UTF-8 byte-order mark
+  is accepted.
+- A number is what Python's ``float()`` reads, limited to ASCII: digits 0-9, no ``_``
+  separators (``5_0``, Arabic-Indic or full-width digits are refused).
 - An empty cell, ``nan`` or ``NA`` (any case) means "not given at this station" and
   becomes NaN; ``x`` must always be given; infinite values are refused.
 - Rows may come in any order and flights may be interleaved: the stations of each
   flight are sorted by ``x`` (stably), and flights keep the order in which they first
   appear. Reordering the rows of a file therefore never changes what is read.
-- Every flight read from a file has every column of the file; a column that a flight
-  never gives is all NaN.
+- Every flight read has every column of the table; a column that a flight never gives
+  is all NaN.
 - `write_flights` writes each float as ``repr(float(v))`` and NaN as an empty cell,
   so reading a written file gives back every value bit for bit.
 
 Every problem raises `DataError` with a one-line message naming the file, flight,
-row (the 1-based line number, header = line 1) and/or column.
+row (the 1-based line number, header = line 1; for a DataFrame, the index label)
+and/or column. A DataFrame is checked by `freeflight._frame` with the same rules.
 """
-
 from __future__ import annotations
 
 import collections.abc
@@ -39,6 +44,7 @@ import math
 import os
 import pathlib
 import secrets
+import sys
 import types
 from collections.abc import Callable, Iterable, Mapping
 
@@ -49,7 +55,7 @@ from ._errors import DataError
 __all__ = ["Flight", "Flights", "read_flights", "write_flights", "as_flights"]
 
 _RESERVED = ("flight", "x")
-_MISSING = ("", "nan", "na")  # lower-cased cell texts that mean "not given"
+_MISSING = ("", "na")  # lower-cased cell texts that mean "not given", besides what float() reads as NaN
 
 
 def _name_problem(name) -> str | None:
@@ -307,49 +313,104 @@ def _read_text(path: str) -> str:
     return text
 
 
-def _parse_header(fields: list[str], path: str) -> list[str]:
-    names = [f.strip() for f in fields]
-    for required in _RESERVED:
+def _roles(flight, x) -> tuple[str, str]:
+    """The names of the flight and station columns, checked."""
+    if not (isinstance(flight, str) and isinstance(x, str) and flight and x and flight != x):
+        raise DataError(f"read_flights: flight={flight!r} and x={x!r} must name two different columns")
+    return flight, x
+
+
+def _check_columns(names: list, flight: str, x: str, source: str) -> list[int]:
+    """The positions of the data columns among `names`; DataError on a bad header.
+
+    The flight and station columns must be present; every name must appear once; the
+    data columns must be identifiers and not ``flight``/``x`` (the names they take
+    in a `Flight`).
+    """
+    for required in (flight, x):
         if required not in names:
-            shown = ", ".join(n if n.isprintable() else repr(n) for n in names)  # keep it one line
-            raise DataError(f"{path}: missing required column {required!r} (columns: {shown})")
+            shown = ", ".join(n if isinstance(n, str) and n.isprintable() else repr(n) for n in names)  # one line
+            raise DataError(f"{source}: missing required column {required!r} (columns: {shown})")
+    data = []
     for i, name in enumerate(names):
         if name in names[:i]:
-            raise DataError(f"{path}: column {name!r} appears twice in the header")
-        if not name.isidentifier():
-            raise DataError(f"{path}: column {i + 1} name {name!r} is not an identifier")
-    return names
+            raise DataError(f"{source}: column {name!r} appears twice in the header")
+        if name in (flight, x):
+            continue
+        if not isinstance(name, str) or not name.isidentifier():
+            raise DataError(f"{source}: column {i + 1} name {name!r} is not an identifier")
+        if name in _RESERVED:
+            role = "flight names" if name == "flight" else "stations"
+            column = flight if name == "flight" else x
+            raise DataError(f"{source}: column {i + 1} name {name!r} is reserved ({role} are column {column!r})")
+        data.append(i)
+    return data
+
+
+@dataclasses.dataclass(frozen=True)
+class _Table:
+    """Checked rows in the long layout, before they are grouped into flights.
+
+    `flights` (a name per row), `x` (n,) and `values` (n, len(names)) are in source
+    order; `labels` name each row in messages (line numbers of a file, index labels of
+    a DataFrame), `labels_word` says what they are ("rows 5 and 9").
+    """
+
+    source: str
+    names: list[str]
+    flights: list[str]
+    x: np.ndarray
+    values: np.ndarray
+    labels: list
+    labels_word: str
 
 
 def _parse_value(cell: str, where: str, *, required: bool = False) -> float:
-    """The float in `cell`; NaN for an empty/NaN cell unless `required`."""
+    """The number in `cell`; NaN for an empty, ``nan`` or ``NA`` cell unless `required`.
+
+    A number is what Python's ``float()`` reads, after surrounding whitespace is
+    stripped, limited to ASCII: ``float()`` alone would also take ``5_0`` and
+    Arabic-Indic or full-width digits.
+    """
     text = cell.strip()
-    if text.lower() in _MISSING:
-        if required:
-            raise DataError(f"{where}: value is {'empty' if not text else text!r}; x must be given")
-        return math.nan
     try:
         value = float(text)
     except ValueError:
-        raise DataError(f"{where}: {text[:40]!r} is not a number") from None
-    if math.isinf(value):
-        raise DataError(f"{where}: infinite value {text[:40]!r}")
-    if math.isnan(value) and required:
-        raise DataError(f"{where}: value is {text!r}; x must be given")
+        if text.lower() not in _MISSING:
+            raise DataError(f"{where}: {text[:40]!r} is not a number") from None
+        value = math.nan
+    else:
+        if not text.isascii() or "_" in text:
+            raise DataError(f"{where}: {text[:40]!r} is not a number (digits must be ASCII 0-9, without '_')")
+        if math.isinf(value):
+            raise DataError(f"{where}: infinite value {text[:40]!r}")
+    if required and math.isnan(value):
+        raise DataError(f"{where}: value is {'empty' if not text else text!r}; x must be given")
     return value
 
 
-def _parse_rows(text: str, path: str):
-    """The header names and, per flight (first-appearance order), [(x, line, values)]."""
+def _parse_csv(text: str, path: str, flight: str, x: str) -> _Table:
+    """The rows of a CSV text, checked in file order, as a `_Table`.
+
+    The stdlib `csv` module splits the records, not `pandas.read_csv`: pandas pads a
+    row with too few fields with empty cells (pandas-dev/pandas#9729, open since
+    2015), reads a blank line like a row of empty cells, fails on blank lines before
+    the header, and keeps no line numbers, while every check here names the line.
+    """
     reader = csv.reader(io.StringIO(text, newline=""))
-    flights: dict[str, list[tuple[float, int, list[float]]]] = {}
+    names: list[str] = []
+    flights: list[str] = []
+    stations: list[float] = []
+    rows: list[list[float]] = []
+    lines: list[int] = []
     header, line = None, 1
     try:
         for fields in reader:
             if fields and header is None:
-                header = _parse_header(fields, path)
-                ix, iflight = header.index("x"), header.index("flight")
-                others = [i for i, n in enumerate(header) if n not in _RESERVED]
+                header = [f.strip() for f in fields]
+                data = _check_columns(header, flight, x, path)
+                names = [header[i] for i in data]
+                iflight, ix = header.index(flight), header.index(x)
             elif fields:  # blank lines are skipped
                 where = f"{path}, row {line}"
                 if len(fields) != len(header):
@@ -357,40 +418,82 @@ def _parse_rows(text: str, path: str):
                 name = fields[iflight].strip()
                 problem = _name_problem(name)
                 if problem:
-                    raise DataError(f"{where}, column 'flight': {problem}")
-                x = _parse_value(fields[ix], f"{where}, column 'x'", required=True)
-                values = [_parse_value(fields[i], f"{where}, column {header[i]!r}") for i in others]
-                flights.setdefault(name, []).append((x, line, values))
+                    raise DataError(f"{where}, column {flight!r}: {problem}")
+                stations.append(_parse_value(fields[ix], f"{where}, column {x!r}", required=True))
+                rows.append([_parse_value(fields[i], f"{where}, column {header[i]!r}") for i in data])
+                flights.append(name)
+                lines.append(line)
             line = reader.line_num + 1  # next record's first line; quoted fields may span lines
     except csv.Error as exc:
         raise DataError(f"{path}, row {line}: malformed CSV ({exc})") from None
     if not flights:
         raise DataError(f"{path}: no data rows (header only)")
-    return [header[i] for i in others], flights
+    values = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
+    return _Table(path, names, flights, np.array(stations, dtype=np.float64), values, lines, "rows")
 
 
-def read_flights(path: str | os.PathLike) -> Flights:
-    """Read a long-format CSV data file (see the module docstring).
+def _assemble(table: _Table) -> list[Flight]:
+    """The flights of `table`, in order of first appearance, stations sorted by x.
 
-    **Arguments:** `path`: the file.
-
-    **Returns:** the `Flights`, in order of first appearance, with `source` = `path`.
+    The sort is stable, so equal stations keep source order for the message.
     """
-    path = os.fspath(path)
-    names, rows_by_flight = _parse_rows(_read_text(path), path)
+    first: dict[str, int] = {}
+    codes = np.array([first.setdefault(name, len(first)) for name in table.flights], dtype=np.intp)
+    order = np.argsort(table.x, kind="stable")
+    order = order[np.argsort(codes[order], kind="stable")]
+    codes, x = codes[order], table.x[order]
+    twice = (codes[1:] == codes[:-1]) & (x[1:] == x[:-1])
+    if twice.any():
+        i = int(np.argmax(twice))
+        a, b = table.labels[order[i]], table.labels[order[i + 1]]
+        name = table.flights[order[i]]
+        where = f"{table.source}, flight {name!r}: station x = {float(x[i + 1])!r}"
+        raise DataError(f"{where} appears twice ({table.labels_word} {a} and {b})")
+    values = table.values[order]
+    bounds = np.flatnonzero(np.diff(codes)) + 1
     flights = []
-    for name, rows in rows_by_flight.items():
-        rows.sort(key=lambda r: r[0])  # stable: equal x keep file order for the message
-        for (x0, line0, _), (x1, line1, _) in zip(rows, rows[1:]):
-            if x0 == x1:
-                where = f"{path}, flight {name!r}: station x = {x1!r}"
-                raise DataError(f"{where} appears twice (rows {line0} and {line1})")
-        table = np.array([r[2] for r in rows], dtype=np.float64).reshape(len(rows), len(names))
+    for name, rows in zip(first, np.split(np.arange(codes.size), bounds)):
         try:
-            flights.append(Flight(name, [r[0] for r in rows], dict(zip(names, table.T))))
-        except DataError as exc:  # not expected after the checks above, but name the file
-            raise DataError(f"{path}: {exc}") from None
-    return Flights(flights, source=path)
+            flights.append(Flight(name, x[rows], dict(zip(table.names, values[rows].T))))
+        except DataError as exc:  # not expected after the checks above, but name the source
+            raise DataError(f"{table.source}: {exc}") from None
+    return flights
+
+
+def _is_dataframe(obj) -> bool:
+    pandas = sys.modules.get("pandas")  # a DataFrame means pandas is imported: never import it here
+    return pandas is not None and isinstance(obj, pandas.DataFrame)
+
+
+def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
+    """Read flights in the long layout from a CSV file or a pandas DataFrame.
+
+    One row per station: a column naming the flight, a column with the station, and
+    every other column a numeric channel or known input (see the module docstring).
+
+    **Arguments:**
+
+    - `source`: the path of a CSV file, or a `pandas.DataFrame` (its columns are
+      used, its index only names rows in messages).
+    - `flight`, `x`: the names of the flight and station columns, when they are not
+      ``flight`` and ``x``: ``read_flights(df, flight="shot", x="range")``. They
+      become `Flight.name` and `Flight.x`; every other column keeps its name.
+
+    **Returns:** the `Flights`, in order of first appearance, with `source` = the path
+    (None for a DataFrame).
+    """
+    flight, x = _roles(flight, x)
+    if _is_dataframe(source):
+        from ._frame import frame_columns
+
+        names, flights, stations, values, labels = frame_columns(source, flight, x)
+        return Flights(_assemble(_Table("DataFrame", names, flights, stations, values, labels, "index")))
+    if not isinstance(source, (str, os.PathLike)):
+        raise DataError(f"read_flights: cannot read a {type(source).__name__}; pass a path or a pandas DataFrame")
+    path = os.fspath(source)
+    if not isinstance(path, str):
+        raise DataError(f"read_flights: cannot read a {type(path).__name__} path; pass a str or pathlib.Path")
+    return Flights(_assemble(_parse_csv(_read_text(path), path, flight, x)), source=path)
 
 
 def _same_file(a: pathlib.Path, b: str | None) -> bool:
@@ -455,12 +558,13 @@ def write_flights(
 
 
 def as_flights(obj) -> Flights:
-    """`obj` as `Flights`: a `Flights`, a `Flight`, an iterable of `Flight`, or a path to read."""
+    """`obj` as `Flights`: a `Flights`, a `Flight`, an iterable of `Flight`, or what
+    `read_flights` reads with its default column names (a path, a pandas DataFrame)."""
     if isinstance(obj, Flights):
         return obj
     if isinstance(obj, Flight):
         return Flights([obj])
-    if isinstance(obj, (str, os.PathLike)):
+    if isinstance(obj, (str, os.PathLike)) or _is_dataframe(obj):
         return read_flights(obj)
     if isinstance(obj, Iterable):
         return Flights(obj)
