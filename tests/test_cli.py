@@ -5,6 +5,7 @@ Commands run in-process through `freeflight.cli.main(argv)` (one compile per pro
 shape for the whole file); one test runs the installed console script.
 """
 
+import io
 import json
 import os
 import pathlib
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 import freeflight as ff
-from freeflight.cli import load_model, main
+from freeflight.cli import ProgressBar, load_model, main
 from freeflight.data import bundled
 
 FIT_KEYS = {"model", "converged", "status", "message", "solver", "iterations", "sd", "sd_per_flight",
@@ -345,6 +346,61 @@ def test_diagnose_json_structure(gemini, capsys):
 
 def _needs_synthesize():
     pytest.importorskip("freeflight._synthesize", reason="freeflight._synthesize not available yet")
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def _drive(bar):
+    bar(1, 1, "fit of pitch-cubic")
+    for done in range(4):
+        bar(done, 3, f"round 1: candidate {done}")
+    bar(0, 2, "round 2: first")
+    bar.close()
+
+
+def test_progress_bar_writes_plain_lines_where_stderr_is_not_a_terminal():
+    stream = io.StringIO()
+    _drive(ProgressBar(stream))
+    lines = stream.getvalue().splitlines()
+    assert "\r" not in stream.getvalue() and len(lines) == 6  # one line per call
+    assert lines[0].startswith("100%|") and "1/1" in lines[0] and lines[0].endswith("fit of pitch-cubic]")
+    assert [line.split("|")[2].split()[0] for line in lines[1:5]] == ["0/3", "1/3", "2/3", "3/3"]
+    assert "0/2" in lines[5] and lines[5].endswith("round 2: first]")
+
+
+def test_progress_bar_redraws_in_place_on_a_terminal():
+    stream = _Terminal()
+    _drive(ProgressBar(stream))
+    text = stream.getvalue()
+    assert "\r" in text and "3/3" in text and "round 1: candidate 3" in text
+    assert text.count("\n") == 3  # a bar per total, each ended once: the fit, round 1, round 2
+
+
+class _Stop(Exception):
+    """Ends a command where the test has seen what it needs."""
+
+
+@pytest.mark.parametrize("quiet", [True, False])
+def test_diagnose_shows_the_bar_unless_quiet(gemini, capsys, monkeypatch, quiet):
+    seen = []
+
+    def diagnose(*args, progress=None, **options):  # stands in for the diagnosis: no fits
+        seen.append(progress)
+        if progress is not None:
+            progress(1, 2, "round 1: a candidate")
+        raise _Stop
+
+    monkeypatch.setattr(ff, "diagnose", diagnose)
+    with pytest.raises(_Stop):
+        main(["diagnose", str(gemini), "--model", "pitch-cubic", *(["--quiet"] if quiet else [])])
+    err = capsys.readouterr().err
+    if quiet:
+        assert seen == [None] and err == ""
+    else:
+        assert isinstance(seen[0], ProgressBar) and "1/2" in err and "round 1: a candidate" in err
 
 
 def test_simulate_writes_data_that_fit_reads(tmp_path, capsys):

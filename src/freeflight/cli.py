@@ -35,6 +35,7 @@ import os
 import pathlib
 import shlex
 import sys
+import time
 import warnings
 from collections.abc import Callable
 
@@ -203,30 +204,45 @@ class IterationLog:
 
 
 class ProgressBar:
-    """A plain stderr progress bar for ``progress(done, total, label)`` callbacks: redrawn
-    in place on a terminal, one line per step otherwise (logs, pipes)."""
+    """A stderr progress bar (tqdm) for ``progress(done, total, label)`` callbacks.
 
-    def __init__(self, stream, width: int = 28):
-        self.stream, self.width, self.drawn = stream, width, False
+    On a terminal tqdm redraws the bar in place; elsewhere (logs, pipes) each call
+    writes one plain line with the same text (tqdm's carriage returns would pile up
+    there). A call with a new `total` (the next round of the diagnosis), or a `done`
+    below the last one, ends the bar and starts another; `label` is shown after it.
+    """
+
+    def __init__(self, stream):
+        from tqdm import tqdm  # deferred: only a diagnosis with its bar shown needs it
+
+        self.stream, self._tqdm = stream, tqdm
         self.terminal = bool(getattr(stream, "isatty", lambda: False)())
+        self._bar = None  # the live tqdm bar (terminal only)
+        self._total, self._done, self._started = 0, 0, 0.0
 
     def __call__(self, done: int, total: int, label: str = "") -> None:
         total = max(int(total), 1)
         done = min(max(int(done), 0), total)
-        filled = round(self.width * done / total)
-        text = f"[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} {label}".rstrip()
-        if self.terminal:
-            self.stream.write("\r" + text[:100].ljust(100))
-            self.drawn = True
+        if total != self._total or done < self._done:
+            self.close()
+            self._total, self._started = total, time.monotonic()
+            if self.terminal:
+                self._bar = self._tqdm(total=total, file=self.stream, unit="fit", dynamic_ncols=True, leave=True)
+        self._done = done
+        if self._bar is None:
+            elapsed = time.monotonic() - self._started
+            line = self._tqdm.format_meter(done, total, elapsed, ascii=True, unit="fit", postfix=label or None)
+            self.stream.write(line + "\n")
+            self.stream.flush()
         else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
+            self._bar.set_postfix_str(label, refresh=False)
+            self._bar.update(done - self._bar.n)
 
     def close(self) -> None:
-        if self.drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-            self.drawn = False
+        """End the bar (on a terminal its last state stays on screen)."""
+        if self._bar is not None:
+            self._bar.close()
+        self._bar, self._total, self._done = None, 0, 0
 
 
 def _channel_unit(model) -> str:
