@@ -3,7 +3,8 @@
 The notebooks are generated, not edited by hand, so that they stay plain, reviewable
 and free of stale outputs; they are stored without outputs. Each reproduces one of
 Chapman & Kirk's cases and reads ``FREEFLIGHT_NOTEBOOK_SMALL=1`` to run at a small
-size (the test suite executes them that way, `tests/test_notebooks.py`).
+size (the test suite executes them that way, `tests/test_notebooks.py`). Why a
+generator and not jupytext pairing: `notebooks/README.md`.
 """
 
 from __future__ import annotations
