@@ -5,13 +5,13 @@ The F-test, the t-tests and the Ljung-Box statistic need survival functions
 ``I_x(a, b)`` (`scipy.special.betainc`, its complement `betaincc`) and the upper
 regularized incomplete gamma function ``Q(a, x)`` (`gammaincc`, `chdtrc`).
 
-SciPy's own `fdtrc` and `stdtr` form ``x = dfd / (dfd + dfn F)`` (or ``dof / (dof +
-t^2)``), which rounds to 1 for tiny statistics: ``P(F > 1e-12)`` with (1, 1e5) degrees
-of freedom comes out 1.0 instead of 0.9999992, ``P(T > -1e-8)`` with one degree of
-freedom 1.5e-9 off. `_beta_tail` therefore passes whichever of ``x`` and ``1 - x`` is
-below 1/2 (both are formed without cancellation) and computes the smaller of the tail
-and its complement directly; on the grid of `tests/stats_table.py` the results are
-within 1e-13 relative of a 70-digit reference.
+SciPy's own `fdtrc` and `stdtr` lose digits for tiny statistics: ``P(F > 1e-12)``
+with (1, 1) degrees of freedom is 3e-11 relative off, ``P(T > -1e-8)`` with one degree
+of freedom 3e-9 (0.5000000047 for 0.5000000032). `_beta_tail` therefore passes
+whichever of ``x = dfd / (dfd + dfn F)`` and ``1 - x`` is below 1/2 (each formed
+without cancellation) and computes the smaller of the tail and its complement
+directly; on the grid of `tests/stats_table.py` the results are within 1e-13 relative
+of a 70-digit reference (the hand-written code this module replaced: 8e-7).
 
 SciPy is imported on first use, so that ``import freeflight`` does not load it.
 All functions take and return Python floats; the degrees of freedom may be non-integer.
