@@ -393,7 +393,7 @@ def stack(members: Sequence[Member]) -> Member:
 
 def run(corrections: Corrections, ids: Sequence[int], build: Callable[[list], Member], *,
         devices: Sequence | None = None, follow_up: Callable | None = None,
-        progress: Callable[[int, int], None] | None = None) -> dict:
+        progress: Callable[[int, int], None] | None = None, calls: list | None = None) -> dict:
     """Solve the members `ids` through the compiled `corrections`.
 
     **Arguments:**
@@ -410,6 +410,7 @@ def run(corrections: Corrections, ids: Sequence[int], build: Callable[[list], Me
       window with the ids and `Outcome` rows (NumPy) of the members finished in it;
       new ids (unique; `build` must know them) join the end of that device's queue.
     - `progress(done, total)`: members finished and queued so far, after each window.
+    - `calls`: if given, one entry (the device) is appended per call of the program.
 
     **Returns:** ``{id: Outcome row (NumPy)}`` for every member solved.
     """
@@ -451,6 +452,8 @@ def run(corrections: Corrections, ids: Sequence[int], build: Callable[[list], Me
                 added = follow_up(list(rows), outcome) if (follow_up is not None and rows) else None
                 added = [int(i) for i in added or ()]
                 with lock:
+                    if calls is not None:
+                        calls.append(device)
                     results.update(rows)
                     counts["done"] += len(rows)
                     counts["total"] += len(added)

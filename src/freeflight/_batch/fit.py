@@ -137,7 +137,7 @@ def fit_batch(
     groups = _groups(stations, SHARED_AT_LEAST) if shared_steps is not False else [b""] * n
     starts = _Starts(plan, flights, guess_table)
     outcomes: dict[int, object] = {}
-    modes = []
+    modes, calls = [], []
     progressed = [0]
     if progress is not None:
         progress(0, n)
@@ -166,7 +166,7 @@ def fit_batch(
 
             results = _corrections.run(corrections, queue, lambda ids: _members(plan, stacked, *starts.of(ids)),
                                        devices=devices if devices != tuple(jax.devices()[:1]) else None,
-                                       follow_up=follow_up, progress=report)
+                                       follow_up=follow_up, progress=report, calls=calls)
             for ident, outcome in sorted(results.items()):
                 flight = starts.flight_of(ident)
                 if ident != flight and outcome.status != _corrections.CONVERGED:
@@ -180,7 +180,7 @@ def fit_batch(
             starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
         progressed[0] += len(rows)
     return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
-                   solver, starts)
+                   solver, starts, len(calls))
 
 
 class _Starts:
@@ -252,7 +252,8 @@ class _Starts:
             self._fixed_start[f] = np.asarray(outcomes[f].start, dtype=float)
 
 
-def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts) -> BatchResult:
+def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts,
+            calls) -> BatchResult:
     """The `BatchResult` of every flight's final `Outcome` (statistics by
     `freeflight._statistics`, as a single fit's)."""
     n = len(names)
@@ -292,7 +293,7 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
         fixed=types.MappingProxyType({b: _readonly(plan.fixed_values[:, j]) for j, b in enumerate(plan.fixed_bases)}),
         info=types.MappingProxyType({
             "seconds": seconds, "fits_per_second": n / seconds if seconds > 0 else float("nan"),
-            "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
+            "chunks": calls, "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
             "solver": solver, "rescued": len(starts.rescued), "vectorised_start": int(starts.vectorised.sum()),
         }),
     )

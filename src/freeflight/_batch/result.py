@@ -74,7 +74,9 @@ class BatchResult:
       ``"diverged"``, ``"start-failed"``), `iterations` ``(N,)`` (solver steps),
       `sd` ``(N,)`` (sqrt(SSR / (n - p)) at the best iterate, deg), `n_observations`.
     - `fixed`: ``{base: (N,) values}`` of the fixed parameters.
-    - `info`: how the batch ran (seconds, chunks, devices, step sharing, rescues).
+    - `info`: how the batch ran: seconds, ``chunks`` (calls of the compiled
+      program, one per window of a queue), ``chunk_size`` (slots per device),
+      devices, ``modes`` (step sharing per queue), rescues.
     """
 
     model: Model
