@@ -17,7 +17,8 @@ import pytest
 import freeflight as ff
 import problems
 import reference_equations as ref
-from freeflight import _batch, _start
+from freeflight import _batch
+from freeflight.models import pitch_cubic
 from freeflight._errors import DataError, ParameterError
 
 COEFFICIENTS = ("C1", "C2", "C3", "C4")
@@ -182,12 +183,11 @@ def test_use_cpu_cores_after_jax_started_names_the_problem():
 
 def test_vectorised_start_equals_the_single_fit_heuristic():
     flights = GOOD[:3]
-    plan = _batch._plan(ff.models.get("pitch-cubic"), len(flights), None, (), None)
-    alpha = np.stack([f.columns["alpha"] for f in flights])
-    candidates = _batch._pitch_cubic_candidates(plan, STATIONS, alpha, {})
     model = ff.models.get("pitch-cubic")
+    alpha = np.stack([f.columns["alpha"] for f in flights])
+    candidates = model.batch_start(model, STATIONS, {"alpha": alpha}, {})
     for i, flight in enumerate(flights):
-        expected = [_start._eq_a2(model, [flight], {}), _start._eq_a2(model, [flight], {"C2": 0.0, "C4": 0.0})]
+        expected = [pitch_cubic._eq_a2(model, [flight], {}), pitch_cubic._eq_a2(model, [flight], {"C2": 0.0, "C4": 0.0})]
         for candidate, single in zip(candidates, expected):
             for base, values in candidate.items():
                 name = base if base in COEFFICIENTS else f"{base}[{flight.name}]"
@@ -198,9 +198,8 @@ def test_each_flight_starts_from_its_better_candidate(batch):
     """The compiled solve ranks each flight's Eq. A2 candidates by their sum of
     squares, as `Problem.starting_values` does (without its frequency search)."""
     model = ff.models.get("pitch-cubic")
-    plan = _batch._plan(model, len(GOOD), None, (), None)
     alpha = np.stack([f.columns["alpha"] for f in GOOD])
-    candidates = _batch._pitch_cubic_candidates(plan, STATIONS, alpha, {})
+    candidates = model.batch_start(model, STATIONS, {"alpha": alpha}, {})
     chosen = []
     for i, flight in enumerate(GOOD):
         problem = ff.Problem.build(model, [flight])

@@ -99,14 +99,11 @@ def test_extended_model_reproduces_the_model_at_null(name):
                model.vector_field(x, state, coef, inputs).items())
 
 
-def test_density_variants_are_registered_by_model_name():
-    with pytest.raises(ff.ModelError, match="already registered"):
-        ff.extensions.register_density_variant("pitch-cubic", lambda *a: None)
-    custom = ff.models.get("pitch-cubic").replace(name="my-pitch")
+def test_a_density_variant_is_a_field_of_the_model():
+    custom = ff.models.get("pitch-cubic").replace(name="my-pitch", density_variant=None)
     assert ff.extensions.GRADIENT not in ff.extensions.extended(custom).coefficients
     field = ff.extensions.scaled_coefficients(custom.vector_field, ("C1", "C2", "C3", "C4"))
-    ff.extensions.register_density_variant("my-pitch-2", field)
-    opted = custom.replace(name="my-pitch-2")
+    opted = custom.replace(name="my-pitch-2", density_variant=field)
     assert ff.extensions.GRADIENT in ff.extensions.extended(opted).coefficients
 
 

@@ -6,6 +6,7 @@ import pytest
 
 import freeflight as ff
 from freeflight import _start
+from freeflight.models import pitch_cubic
 from problems import GEMINI
 
 STATIONS = np.linspace(5.0, 200.0, 24)
@@ -25,9 +26,9 @@ ALPHA = rows()
 
 
 def test_a2_columns_of_rows_equal_those_of_each_flight_alone():
-    together = _start.a2_columns(STATIONS, ALPHA)  # several rows: the fairing matrix
+    together = pitch_cubic.a2_columns(STATIONS, ALPHA)  # several rows: the fairing matrix
     for b, row in enumerate(ALPHA):
-        alone = _start.a2_columns(STATIONS, row[None])  # one row: its own spline
+        alone = pitch_cubic.a2_columns(STATIONS, row[None])  # one row: its own spline
         for name in ("C1", "C2", "C3", "C4"):
             np.testing.assert_allclose(together[name][b], alone[name][0], rtol=1e-9,
                                        atol=1e-9 * np.max(np.abs(alone[name])))

@@ -16,13 +16,19 @@ like the equation it implements::
 
 Known per-flight constants and profiles arrive in ``inputs`` as scalars already
 evaluated at ``x`` (a profile such as ``density`` is interpolated along the path).
+
+A model holds everything known about it: its equations, its starting values from
+the data (``start``, and ``batch_start`` for many flights at once), the variant
+diagnosis tries for a density change along the path (``density_variant``), and an
+``example`` flight it fits from its own start, which the tests fit for every
+catalog model.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import types
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from ._errors import ModelError
@@ -45,8 +51,45 @@ ROLES = (
 )
 
 
+#: The coefficient a density variant reads: the relative change of density (or
+#: dynamic pressure) per unit distance, 1/L.
+DENSITY_GRADIENT = "rho_gradient"
+
+
 def _frozen(mapping: Mapping | None) -> Mapping:
     return types.MappingProxyType(dict(mapping or {}))
+
+
+def scaled_coefficients(vector_field: Callable, names: Iterable[str]) -> Callable:
+    """A density variant for a model whose aerodynamic terms are all linear in the
+    coefficients `names`: those coefficients are scaled by ``1 + rho_gradient * x``."""
+    names = tuple(names)
+
+    def variant(x, state, coef, inputs):
+        scale = 1.0 + coef[DENSITY_GRADIENT] * x
+        return vector_field(x, state, {**coef, **{n: coef[n] * scale for n in names}}, inputs)
+
+    variant.__doc__ = f"The model with {', '.join(names)} scaled by 1 + {DENSITY_GRADIENT} x."
+    return variant
+
+
+@dataclasses.dataclass(frozen=True)
+class Example:
+    """A flight a model fits from its own starting values (`Model.example`).
+
+    `values` gives every coefficient and initial condition by base name (held ones
+    may be left out); the rest are `freeflight.synthesize`'s arguments: station count
+    and `length` (from `first`), known `constants` and `profiles`, and the Gaussian
+    measurement `noise` (the channels' units).
+    """
+
+    values: Mapping[str, float]
+    stations: int = 24
+    length: float = 200.0
+    first: float = 0.0
+    constants: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    profiles: Mapping[str, object] = dataclasses.field(default_factory=dict)
+    noise: float = 0.1
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -75,8 +118,22 @@ class Model:
       them (e.g. a Magnus term held at 0).
     - `roles`: ``{coefficient: role}``, one of `ROLES`; lets diagnosis and conversion
       find the static moment, damping, trim, ... of any model.
-    - `start`: optional ``start(model, flights, fixed) -> {name: value}`` giving
-      starting values from the data (names as in a fit, shared or ``name[flight]``).
+    - `start`: optional ``start(model, flights, fixed) -> {name: value}`` (or a list
+      of such candidates) giving starting values from the data (names as in a fit,
+      shared or ``name[flight]``); the fitter starts from the candidate closest to
+      the data.
+    - `batch_start`: optional ``batch_start(model, x, measured, fixed) -> [{base:
+      (B,) values}]``: start candidates for B flights at once, each fitted alone,
+      at common stations `x` ``(S,)`` with every channel measured (``measured``:
+      ``{channel: (B, S)}``; ``fixed``: ``{base: (B,)}``); `fit_batch` uses it
+      instead of calling `start` per flight. NaN marks an unusable value.
+    - `density_variant`: optional vector field of the same signature that also reads
+      ``coef["rho_gradient"]`` (`DENSITY_GRADIENT`, 1/L), scaling the aerodynamic
+      terms by ``1 + rho_gradient * x`` and leaving inertial ones alone, equal to
+      `vector_field` at 0; diagnosis tries it when the data carry no density
+      profile (`scaled_coefficients` builds one when the aerodynamic terms are all
+      linear in some coefficients).
+    - `example`: optional `Example`, a flight this model fits from its own start.
     - `units`: ``{parameter: unit string}`` for reports, e.g. ``{"C3": "1/ft^2"}``.
     - `description`: one paragraph for ``freeflight models`` and the docs.
     - `unbounded`: states that may legitimately grow without bound (e.g. a roll
@@ -97,6 +154,9 @@ class Model:
     units: Mapping[str, str] = dataclasses.field(default_factory=dict)
     description: str = ""
     unbounded: tuple[str, ...] = ()
+    batch_start: Callable | None = None
+    density_variant: Callable | None = None
+    example: Example | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731

@@ -1,43 +1,36 @@
-"""Starting values from the data, so that a fit needs no guess (the paper's Appendix).
+"""Tools for starting values from the data, so that a fit needs no guess (the
+paper's Appendix). Each model's own heuristic lives in its model file
+(`freeflight.models`); these are the pieces they share:
 
-- `pitch_cubic_start`: the integral-equation linear least squares of Eq. A2. Twice
-  integrating Eq. 2 from the first station x1 gives, at every station,
+- `default_start`: observed states from the first stations, others 0 (what every
+  model gets for the unknowns its heuristic does not give);
+- `fair`, `cumulative`: spline fairing of data rows (the paper's "hand fairing") and
+  running integrals, for integral-equation starts such as Eq. A2;
+- `carry_back`: a state carried from the first station back to x = 0 by RK4;
+- `extrapolate_to_origin`: the value at x = 0 of the line through the first points;
+- `oscillation_estimate`: a damped sinusoid fitted by search, common to all flights
+  and per flight;
+- `matrix_pencil`, `mode_amplitudes`: exponents and amplitudes of a sum of exponentials.
 
-      alpha(x) = alpha(x1) + K (x - x1) - C1 I[alpha] - C2/3 I[alpha^3]
-                 - C3 II[alpha] - C4 II[alpha^3],      K = alpha'(x1) + C1 alpha(x1) + C2 alpha(x1)^3 / 3
-
-  with I, II the single and double integrals from x1. The data are faired with a
-  cubic spline (the paper's "hand fairing") to form the integrals; the equations of
-  all flights are solved together (shared C1..C4, per-flight alpha(x1), K), and the
-  state at x1 is carried back to x = 0 with the fitted coefficients. The integral
-  columns (`a2_columns`), the carry-back (`carry_back`) and `extrapolate_to_origin`
-  take rows of flights, so `fit_batch`'s vectorised start uses them too.
-- `oscillation_estimate`: a frequency/damping estimate (a damped sinusoid common to
-  all flights, by search), the second candidate for `pitch-cubic`; the fitter keeps
-  whichever candidate simulates closer to the data.
-- `tricyclic_start`: a frequency/damping estimate. The complex angle xi = beta + i alpha
-  of Eq. 9 obeys ``xi'' + (A1 + i P) xi' + A2 xi = -(A3 + i A4) exp(-i p x)`` with
-  P = (Ix/Iy) p: a sum of two damped rotating modes and a trim mode at -p. A matrix
-  pencil on the resampled data finds the three exponents; A1, A2, p, A3, A4 and the
-  initial conditions follow in closed form.
+They take rows of flights where that is natural, so that vectorised batch starts
+(`Model.batch_start`) use them too.
 """
 
 from __future__ import annotations
 
-import functools
 
 import numpy as np
 
 from ._interpolate import spline_coefficients
 
 
-def _measured(flight, channel):
+def measured(flight, channel):
     values = flight.columns[channel]
     given = np.isfinite(values)
     return flight.x[given], values[given]
 
 
-def _fair(x, rows, fine=16):
+def fair(x, rows, fine=16):
     """A fine grid over [x0, x_end] and the spline fairing of every row of data on it.
 
     `rows` ``(B, S)`` are values at the common stations `x` ``(S,)``; returns the
@@ -60,31 +53,12 @@ def _fair(x, rows, fine=16):
     return grid, faired(rows[0])[None]
 
 
-def _cumulative(grid, values):
+def cumulative(grid, values):
     """Running trapezoidal integral from grid[0], along the last axis of `values`."""
     steps = 0.5 * (values[..., 1:] + values[..., :-1]) * np.diff(grid)
     return np.concatenate([np.zeros(values.shape[:-1] + (1,)), np.cumsum(steps, axis=-1)], axis=-1)
 
 
-def a2_columns(x, alpha) -> dict:
-    """The integral columns of Eq. A2 at the stations, for flights at common stations.
-
-    **Arguments:**
-
-    - `x`: ``(S,)`` increasing stations (ft), S >= 3.
-    - `alpha`: ``(B, S)`` angles (deg) of B flights at `x`, every value measured.
-
-    **Returns:** ``{"C1": -I[alpha], "C2": -I[alpha^3] / 3, "C3": -II[alpha],
-    "C4": -II[alpha^3]}``, each ``(B, S)``: the multipliers of C1..C4 in Eq. A2,
-    with I, II the single and double integrals from x[0] of the spline-faired data
-    (trapezoids on a grid 16 times finer than the stations).
-    """
-    x = np.asarray(x, dtype=float)
-    grid, faired = _fair(x, np.asarray(alpha, dtype=float))
-    at_stations = np.searchsorted(grid, x)
-    i1, i3 = _cumulative(grid, faired), _cumulative(grid, faired**3)
-    integrals = {"C1": -i1, "C2": -i3 / 3, "C3": -_cumulative(grid, i1), "C4": -_cumulative(grid, i3)}
-    return {c: v[:, at_stations] for c, v in integrals.items()}
 
 
 def extrapolate_to_origin(x, values, points=3):
@@ -109,7 +83,7 @@ def default_start(model, flights, fixed):
     for flight in flights:
         for channel, state in (model.channels.items() if hasattr(model.channels, "items") else ()):
             if channel in flight.columns:
-                x, values = _measured(flight, channel)
+                x, values = measured(flight, channel)
                 if len(x):
                     start[f"{state}0[{flight.name}]"] = extrapolate_to_origin(x, values)
     return start
@@ -165,123 +139,14 @@ def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARR
     return {s: float(v) if v.ndim == 0 else v for s, v in zip(model.states, y)}
 
 
-def pitch_cubic_start(model, flights, fixed):
-    """Eq. A2 starting values for `pitch-cubic`, as candidates for the fitter to rank.
-
-    Returns the full solution (C1..C4 from the integrals) and the linear one (C2 = C4
-    = 0, as the paper's Appendix recommends when the nonlinearities are modest); the
-    fitter starts from whichever simulates closer to the data.
-    """
-    system = functools.cache(lambda: _a2_system(flights))  # the integrals serve both variants
-    makers = [lambda: _eq_a2(model, flights, fixed, system())]
-    if not {"C2", "C4"} <= set(fixed):
-        makers.append(lambda: _eq_a2(model, flights, {**fixed, "C2": 0.0, "C4": 0.0}, system()))
-    estimate = oscillation_estimate(flights, "alpha")
-    if estimate is not None:
-        makers.append(lambda: _linear_oscillation(estimate["shared"], fixed))
-        makers.append(lambda: _quasi_linear(model, estimate["flights"], fixed, flights))
-    candidates = []
-    for make in makers:  # one heuristic failing must not take the others with it
-        try:
-            candidates.append(make())
-        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-            continue
-    return [c for c in candidates if c and all(np.isfinite(v) for v in c.values())]
 
 
-def _linear_oscillation(shared, fixed):
-    """C1, C3 and initial conditions of the damped sinusoid common to all flights."""
-    omega, sigma, amplitudes = shared
-    linear = {"C1": 2 * sigma, "C2": 0.0, "C3": omega**2 + sigma**2, "C4": 0.0}
-    start = {c: v for c, v in linear.items() if c not in fixed}
-    for name, (a, b) in amplitudes.items():
-        start[f"alpha0[{name}]"], start[f"dalpha0[{name}]"] = a, -sigma * a + omega * b
-    return start
 
 
-def _quasi_linear(model, per_flight, fixed, flights):
-    """Eq. 2 coefficients from the per-flight frequency and damping at different
-    amplitudes (the quasi-linear method the paper cites): for alpha ~ A cos(omega x),
-    omega^2 = C3 + (3/4) C4 A^2 and the amplitude decays at (C1 + C2 A^2 / 4) / 2.
-    Needs flights of different amplitudes for the cubic terms; otherwise linear."""
-    rows = []
-    for flight in flights:
-        if flight.name not in per_flight:
-            continue
-        omega, sigma, a, b = per_flight[flight.name]
-        x, _ = _measured(flight, "alpha")
-        amplitude = np.hypot(a, b) * np.exp(-sigma * x.mean())  # mid-flight amplitude
-        rows.append((omega**2 + sigma**2, 2 * sigma, amplitude**2, flight.name, omega, sigma, a, b))
-    if not rows:
-        return {}
-    frequency2, damping, amplitude2 = (np.array([r[i] for r in rows]) for i in range(3))
-    spread = amplitude2.max() > 1.5 * amplitude2.min() and len(rows) >= 2
-    values = {}
-    for linear, cubic, weight, target in (("C3", "C4", 0.75, frequency2), ("C1", "C2", 0.25, damping)):
-        if linear in fixed:
-            values[linear] = fixed[linear]
-        if spread and cubic not in fixed and linear not in fixed:
-            design = np.stack([np.ones_like(amplitude2), weight * amplitude2], axis=1)
-            (values[linear], values[cubic]), *_ = np.linalg.lstsq(design, target, rcond=None)
-        else:
-            values.setdefault(cubic, fixed.get(cubic, 0.0))
-            values.setdefault(linear, float(np.mean(target - weight * values[cubic] * amplitude2)))
-    # Initial conditions with these coefficients: Eq. A2 over each flight's first
-    # period and a half only, where the integrals of the faired data are still
-    # accurate (only alpha(x1) and K remain unknown), carried back to x = 0.
-    coefficients = {c: float(values.get(c, fixed.get(c, 0.0))) for c in ("C1", "C2", "C3", "C4")}
-    early = []
-    for flight, row in zip([f for f in flights if f.name in per_flight], rows):
-        x = flight.x
-        window = x <= x[0] + 3 * np.pi / row[4]
-        early.append(flight.select(window) if window.sum() >= 4 else flight)
-    start = _eq_a2(model, early, coefficients)
-    if not start:
-        return {}
-    return {k: v for k, v in start.items() if k not in fixed}
 
 
-def _a2_system(flights):
-    """``[(f, flight, x, alpha, columns)]``: the measured angles and Eq. A2 integral
-    columns (`a2_columns`) of every flight `f` with at least 3 measured angles."""
-    system = []
-    for f, flight in enumerate(flights):
-        x, alpha = _measured(flight, "alpha")
-        if len(x) >= 3:
-            system.append((f, flight, x, alpha, {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}))
-    return system
 
 
-def _eq_a2(model, flights, fixed, system=None):
-    """Eq. A2's linear least squares: C1..C4 not in `fixed` shared by `flights`, with
-    per-flight alpha(x1) and K, carried back to x = 0 (`system`: `_a2_system` of
-    `flights`, if already computed)."""
-    coefficients = ("C1", "C2", "C3", "C4")
-    free = [c for c in coefficients if c not in fixed]
-    rows, rhs, blocks = [], [], []
-    for f, flight, x, alpha, columns in _a2_system(flights) if system is None else system:
-        known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
-        local = np.zeros((len(x), 2 * len(flights)))
-        local[:, 2 * f], local[:, 2 * f + 1] = 1.0, x - x[0]
-        rows.append(np.column_stack([local] + [columns[c] for c in free]))
-        rhs.append(alpha - known)
-        blocks.append((f, flight, x[0]))
-    if not rows:
-        return {}
-    solution, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
-    values = {c: fixed.get(c, 0.0) for c in coefficients}
-    values.update(zip(free, solution[2 * len(flights):]))
-    if not values["C3"] > 0:  # not oscillatory: no useful estimate
-        return {}
-    start = dict(values)
-    index = np.array([f for f, _, _ in blocks])
-    a1, k = solution[2 * index], solution[2 * index + 1]
-    da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
-    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, _, x1 in blocks]))
-    for b, (_, flight, _) in enumerate(blocks):
-        start[f"alpha0[{flight.name}]"] = float(state["alpha"][b])
-        start[f"dalpha0[{flight.name}]"] = float(state["dalpha"][b])
-    return start
 
 
 def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
@@ -298,7 +163,7 @@ def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
     cycle over the span; the refinement resolves a 20th of a grid step. Measured on
     the Gemini flights: the same frequencies as 1,500 to 2e-4 relative, 10x faster.
     """
-    data = [(f.name, *_measured(f, channel)) for f in flights]
+    data = [(f.name, *measured(f, channel)) for f in flights]
     data = [d for d in data if len(d[1]) >= 4]
     if not data:
         return None
@@ -363,62 +228,13 @@ def matrix_pencil(x, signal, order):
     return np.log(z.astype(complex)) / (x[1] - x[0])
 
 
-def _amplitudes(x, signal, exponents):
+def mode_amplitudes(x, signal, exponents):
     basis = np.exp(np.outer(x, exponents))
     amplitudes, *_ = np.linalg.lstsq(basis, signal, rcond=None)
     return amplitudes
 
 
-def tricyclic_start(model, flights, fixed, density=None):
-    """Closed-form starting values for `tricyclic` from a matrix pencil of beta + i alpha.
-
-    Coefficients come from the flight with the most stations and are shared; the
-    initial conditions of every flight come from its own modal fit.
-    """
-    estimates = [_tricyclic_flight(flight) for flight in flights]
-    estimates = [e for e in estimates if e is not None]
-    if not estimates:
-        return {}
-    best = max(estimates, key=lambda e: e["stations"])
-    start = {k: best[k] for k in ("p", "A1", "A2", "A3", "A4")}
-    for e in estimates:
-        start.update({f"{s}0[{e['flight']}]": e[s] for s in ("alpha", "dalpha", "beta", "dbeta")})
-    return start
 
 
-def _tricyclic_flight(flight):
-    if not {"alpha", "beta", "Ix_Iy"} <= set(flight.columns):
-        return None
-    given = np.isfinite(flight.columns["alpha"]) & np.isfinite(flight.columns["beta"])
-    x = flight.x[given]
-    if len(x) < 8:
-        return None
-    xi = flight.columns["beta"][given] + 1j * flight.columns["alpha"][given]
-    uniform = np.linspace(x[0], x[-1], 2 * len(x))
-    resampled = np.interp(uniform, x, xi.real) + 1j * np.interp(uniform, x, xi.imag)
-    exponents = matrix_pencil(uniform - x[0], resampled, 3)
-    ix_iy = flight.constant("Ix_Iy")
-    # Which exponent is the trim mode (undamped, at -p, consistent with P = Ix_Iy p)?
-    def mismatch(k):
-        pair = [exponents[j] for j in range(3) if j != k]
-        return abs(exponents[k].real) + abs(-sum(pair).imag - ix_iy * -exponents[k].imag)
-    trim = min(range(3), key=mismatch)
-    pair = np.array([exponents[j] for j in range(3) if j != trim])
-    p = -exponents[trim].imag
-    a1 = -float(pair.sum().real)
-    a2 = float((pair[0] * pair[1]).real)
-    exponents = np.array([pair[0], pair[1], -1j * p])
-    amplitudes = _amplitudes(x, xi, exponents)
-    k = amplitudes[2]
-    trim_moment = -k * (a2 - p**2 + p * ix_iy * p - 1j * p * a1)
-    xi0 = amplitudes.sum()
-    dxi0 = (amplitudes * exponents).sum()
-    if not all(np.isfinite([p, a1, a2, xi0, dxi0])):
-        return None
-    return {
-        "flight": flight.name, "stations": len(x), "p": float(p), "A1": a1, "A2": a2,
-        "A3": float(trim_moment.real), "A4": float(trim_moment.imag),
-        "alpha": float(xi0.imag), "dalpha": float(dxi0.imag), "beta": float(xi0.real), "dbeta": float(dxi0.real),
-    }
 
 

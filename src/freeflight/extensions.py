@@ -14,7 +14,10 @@ and how to add one::
 
     ff.extensions.register(PerFlightDamping())
 
-Models opt in to the ``density-variation`` extension with `register_density_variant`.
+A model opts in to the ``density-variation`` extension with its field
+``density_variant`` (`scaled_coefficients` builds one)::
+
+    mine = mine.replace(density_variant=ff.extensions.scaled_coefficients(mine.vector_field, ("A1", "A2")))
 """
 
 from ._diagnose.extensions import (  # noqa: F401
@@ -31,6 +34,5 @@ from ._diagnose.variants import (  # noqa: F401
     GRADIENT as GRADIENT,
     bias_name as bias_name,
     extended as extended,
-    register_density_variant as register_density_variant,
     scaled_coefficients as scaled_coefficients,
 )

@@ -20,4 +20,3 @@ from .fit import DEFAULT_CHUNK as DEFAULT_CHUNK, DEFAULT_CHUNK_ACCELERATOR as DE
 from .fit import fit_batch as fit_batch
 from .plan import _guess_table as _guess_table, _plan as _plan
 from .result import BatchFlight as BatchFlight, BatchResult as BatchResult
-from .starts import _pitch_cubic_candidates as _pitch_cubic_candidates

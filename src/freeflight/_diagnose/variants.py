@@ -15,23 +15,24 @@ is what lets all candidates of one search round share one compiled, batched solv
 (a different `Model` object would compile anew). The extended model of a model is
 built once and cached.
 
-Which terms are aerodynamic is model knowledge: the density variant of a model is a
-vector field that reads ``coef["rho_gradient"]``, registered by model name with
-`register_density_variant` (catalog models are registered below).
+Which terms are aerodynamic is model knowledge: the density variant of a model is its
+field `Model.density_variant`, a vector field that reads ``coef["rho_gradient"]``
+(each catalog model file defines its own).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 
-from .._errors import ModelError
+from .._model import DENSITY_GRADIENT as GRADIENT
 from .._model import Model
+from .._model import scaled_coefficients as scaled_coefficients  # noqa: F401  (re-exported)
 
-GRADIENT = "rho_gradient"
 EXTENDED_SUFFIX = "+extensions"
 
-_DENSITY_VARIANTS: dict[str, Callable] = {}
-_EXTENDED: dict[Model, Model] = {}  # model -> its extended model (identity-keyed)
+# Caches, not registries: one extended model per model object, so that every
+# candidate of a search shares one compiled program.
+_EXTENDED: dict[Model, Model] = {}  # model -> its extended model
 _ORIGINAL: dict[Model, Model] = {}  # extended model -> the model it extends
 
 
@@ -40,45 +41,17 @@ def bias_name(channel: str) -> str:
     return f"bias_{channel}"
 
 
-def register_density_variant(model_name: str, vector_field: Callable, *, replace: bool = False) -> None:
-    """Let models called `model_name` be tried with a density gradient along the path.
-
-    `vector_field` has the model's signature ``f(x, state, coef, inputs)`` and reads the
-    extra coefficient ``coef["rho_gradient"]`` (1/L): the relative change of density per
-    unit distance, scaling every aerodynamic term by ``1 + rho_gradient * x`` and
-    leaving inertial terms (``alpha''``, gyroscopic coupling) alone. At
-    ``rho_gradient = 0`` it must equal the model's own vector field.
-    """
-    if model_name in _DENSITY_VARIANTS and not replace:
-        raise ModelError(f"a density variant for {model_name!r} is already registered; pass replace=True")
-    _DENSITY_VARIANTS[model_name] = vector_field
-
-
-def scaled_coefficients(vector_field: Callable, names: Iterable[str]) -> Callable:
-    """A density variant for a model whose aerodynamic terms are all linear in the
-    coefficients `names`: those coefficients are scaled by ``1 + rho_gradient * x``."""
-    names = tuple(names)
-
-    def variant(x, state, coef, inputs):
-        scale = 1.0 + coef[GRADIENT] * x
-        return vector_field(x, state, {**coef, **{n: coef[n] * scale for n in names}}, inputs)
-
-    variant.__doc__ = f"The model with {', '.join(names)} scaled by 1 + {GRADIENT} x."
-    return variant
-
-
 def original(model: Model) -> Model:
     """The model an extended model extends (the model itself otherwise)."""
     return _ORIGINAL.get(model, model)
 
 
 def density_variant(model: Model) -> Callable | None:
-    """The registered density variant for `model` (None if there is none, or the model
-    already takes a density profile)."""
+    """The density variant of `model` (`Model.density_variant`; None if it has none,
+    or takes a density profile already)."""
     if "density" in model.profiles:
         return None
-    base = original(model)
-    return _DENSITY_VARIANTS.get(base.name)
+    return original(model).density_variant
 
 
 def extended(model: Model) -> Model:
@@ -119,6 +92,8 @@ def extended(model: Model) -> Model:
         held={**model.held, **{e: 0.0 for e in extras}},
         roles={**model.roles, **{b: "bias" for b in biases}, **({GRADIENT: "density-gradient"} if variant else {})},
         start=start if model.start is not None else None,
+        batch_start=None,
+        density_variant=None,
         units=units,
         description=(f"{model.name} with diagnosis extensions held at 0 unless freed: "
                      f"{', '.join(extras) or 'none'}. " + model.description),
@@ -126,36 +101,3 @@ def extended(model: Model) -> Model:
     _EXTENDED[model] = result
     _ORIGINAL[result] = model
     return result
-
-
-# -- density variants of the catalog models --------------------------------------------------
-
-
-def _pitch_cubic_density(x, state, coef, inputs):
-    """Eq. 2 with both moments scaled by the density ratio 1 + g x (as Eq. 10 does Eq. 9):
-    alpha'' + (1 + g x) [(C1 + C2 alpha^2) alpha' + (C3 + C4 alpha^2) alpha] = 0."""
-    alpha, dalpha = state["alpha"], state["dalpha"]
-    scale = 1.0 + coef[GRADIENT] * x
-    damping = coef["C1"] + coef["C2"] * alpha**2
-    restoring = coef["C3"] + coef["C4"] * alpha**2
-    return {"alpha": dalpha, "dalpha": -scale * (damping * dalpha + restoring * alpha)}
-
-
-def _tricyclic_density(x, state, coef, inputs):
-    """Eq. 9 with the aerodynamic terms (A1..A4, Magnus) scaled by 1 + g x: Eq. 10 with
-    rho(x) = 1 + g x; the gyroscopic terms are inertial and unscaled."""
-    from ..models.tricyclic import tricyclic_terms
-
-    return tricyclic_terms(x, state, coef, inputs, aero_scale=1.0 + coef[GRADIENT] * x)
-
-
-def _register_catalog():
-    from ..models.rolling_trim import rolling_trim
-
-    register_density_variant("pitch-cubic", _pitch_cubic_density)
-    register_density_variant("tricyclic", _tricyclic_density)
-    # Every aerodynamic moment of rolling-trim (static, trim, damping) is linear in K, K3, D.
-    register_density_variant("rolling-trim", scaled_coefficients(rolling_trim, ("K", "K3", "D")))
-
-
-_register_catalog()

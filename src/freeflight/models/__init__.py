@@ -1,16 +1,18 @@
 """The model catalog: ``get(name)`` returns a `Model`; ``register`` adds one.
 
-One module per family; each defines ``MODEL``. The CLI takes the same names.
+One module per family, each defining ``MODEL`` with everything known about it
+(equations, starting values, density variant, an example flight): a new catalog
+model is a new module here, found and registered at import, in module-name order.
+The CLI takes the same names.
 """
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
+
 from .._errors import ModelError
 from .._model import Model
-from . import pitch_cubic as _pitch_cubic
-from . import rolling_trim as _rolling_trim
-from . import tricyclic as _tricyclic
-from . import tricyclic_density as _tricyclic_density
 
 _CATALOG: dict[str, Model] = {}
 
@@ -38,5 +40,11 @@ def names() -> tuple[str, ...]:
     return tuple(_CATALOG)
 
 
-for _module in (_pitch_cubic, _tricyclic, _tricyclic_density, _rolling_trim):
-    register(_module.MODEL)
+def _discover():
+    for name in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+        module = importlib.import_module(f"{__name__}.{name}")
+        if isinstance(getattr(module, "MODEL", None), Model):
+            register(module.MODEL)
+
+
+_discover()

@@ -8,12 +8,30 @@ Chapman & Kirk (1970), Eq. 2, with primes denoting d/dx along the flight path::
 C4 1/(ft^2 deg^2). C1, C2 define the damping moment (positive C1 damps), C3, C4 the
 static moment (positive C3 restores). The initial conditions ``alpha0`` (deg) and
 ``dalpha0`` (deg/ft) are alpha(0) and alpha'(0) at x = 0 of each flight.
+
+Starting values (the paper's Appendix): the integral-equation linear least squares of
+Eq. A2. Twice integrating Eq. 2 from the first station x1 gives, at every station,
+
+    alpha(x) = alpha(x1) + K (x - x1) - C1 I[alpha] - C2/3 I[alpha^3]
+               - C3 II[alpha] - C4 II[alpha^3],      K = alpha'(x1) + C1 alpha(x1) + C2 alpha(x1)^3 / 3
+
+with I, II the single and double integrals from x1 of the spline-faired data; the
+equations of all flights are solved together (shared C1..C4, per-flight alpha(x1), K)
+and the state at x1 is carried back to x = 0. Beside the full solution: the linear one
+(C2 = C4 = 0), the damped sinusoid common to all flights, and the quasi-linear
+estimate from per-flight frequencies at different amplitudes; the fitter starts from
+the candidate that simulates closest to the data. `batch_start` computes the two Eq.
+A2 candidates of many single-flight fits at once.
 """
 
 from __future__ import annotations
 
-from .._model import Model
-from .._start import pitch_cubic_start
+import functools
+
+import numpy as np
+
+from .._model import Example, Model
+from .._start import carry_back, cumulative, fair, measured, oscillation_estimate
 
 
 def pitch_cubic(x, state, coef, inputs):
@@ -24,6 +42,208 @@ def pitch_cubic(x, state, coef, inputs):
     return {"alpha": dalpha, "dalpha": -damping * dalpha - restoring * alpha}
 
 
+def pitch_cubic_density(x, state, coef, inputs):
+    """Eq. 2 with both moments scaled by the density ratio 1 + g x (as Eq. 10 does Eq. 9):
+    alpha'' + (1 + g x) [(C1 + C2 alpha^2) alpha' + (C3 + C4 alpha^2) alpha] = 0."""
+    alpha, dalpha = state["alpha"], state["dalpha"]
+    scale = 1.0 + coef["rho_gradient"] * x
+    damping = coef["C1"] + coef["C2"] * alpha**2
+    restoring = coef["C3"] + coef["C4"] * alpha**2
+    return {"alpha": dalpha, "dalpha": -scale * (damping * dalpha + restoring * alpha)}
+
+
+# -- starting values -----------------------------------------------------------------------
+
+
+def a2_columns(x, alpha) -> dict:
+    """The integral columns of Eq. A2 at the stations, for flights at common stations.
+
+    **Arguments:**
+
+    - `x`: ``(S,)`` increasing stations (ft), S >= 3.
+    - `alpha`: ``(B, S)`` angles (deg) of B flights at `x`, every value measured.
+
+    **Returns:** ``{"C1": -I[alpha], "C2": -I[alpha^3] / 3, "C3": -II[alpha],
+    "C4": -II[alpha^3]}``, each ``(B, S)``: the multipliers of C1..C4 in Eq. A2,
+    with I, II the single and double integrals from x[0] of the spline-faired data
+    (trapezoids on a grid 16 times finer than the stations).
+    """
+    x = np.asarray(x, dtype=float)
+    grid, faired = fair(x, np.asarray(alpha, dtype=float))
+    at_stations = np.searchsorted(grid, x)
+    i1, i3 = cumulative(grid, faired), cumulative(grid, faired**3)
+    integrals = {"C1": -i1, "C2": -i3 / 3, "C3": -cumulative(grid, i1), "C4": -cumulative(grid, i3)}
+    return {c: v[:, at_stations] for c, v in integrals.items()}
+
+
+def pitch_cubic_start(model, flights, fixed):
+    """Eq. A2 starting values for `pitch-cubic`, as candidates for the fitter to rank.
+
+    Returns the full solution (C1..C4 from the integrals) and the linear one (C2 = C4
+    = 0, as the paper's Appendix recommends when the nonlinearities are modest); the
+    fitter starts from whichever simulates closer to the data.
+    """
+    system = functools.cache(lambda: _a2_system(flights))  # the integrals serve both variants
+    makers = [lambda: _eq_a2(model, flights, fixed, system())]
+    if not {"C2", "C4"} <= set(fixed):
+        makers.append(lambda: _eq_a2(model, flights, {**fixed, "C2": 0.0, "C4": 0.0}, system()))
+    estimate = oscillation_estimate(flights, "alpha")
+    if estimate is not None:
+        makers.append(lambda: _linear_oscillation(estimate["shared"], fixed))
+        makers.append(lambda: _quasi_linear(model, estimate["flights"], fixed, flights))
+    candidates = []
+    for make in makers:  # one heuristic failing must not take the others with it
+        try:
+            candidates.append(make())
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            continue
+    return [c for c in candidates if c and all(np.isfinite(v) for v in c.values())]
+
+
+def _linear_oscillation(shared, fixed):
+    """C1, C3 and initial conditions of the damped sinusoid common to all flights."""
+    omega, sigma, amplitudes = shared
+    linear = {"C1": 2 * sigma, "C2": 0.0, "C3": omega**2 + sigma**2, "C4": 0.0}
+    start = {c: v for c, v in linear.items() if c not in fixed}
+    for name, (a, b) in amplitudes.items():
+        start[f"alpha0[{name}]"], start[f"dalpha0[{name}]"] = a, -sigma * a + omega * b
+    return start
+
+
+def _quasi_linear(model, per_flight, fixed, flights):
+    """Eq. 2 coefficients from the per-flight frequency and damping at different
+    amplitudes (the quasi-linear method the paper cites): for alpha ~ A cos(omega x),
+    omega^2 = C3 + (3/4) C4 A^2 and the amplitude decays at (C1 + C2 A^2 / 4) / 2.
+    Needs flights of different amplitudes for the cubic terms; otherwise linear."""
+    rows = []
+    for flight in flights:
+        if flight.name not in per_flight:
+            continue
+        omega, sigma, a, b = per_flight[flight.name]
+        x, _ = measured(flight, "alpha")
+        amplitude = np.hypot(a, b) * np.exp(-sigma * x.mean())  # mid-flight amplitude
+        rows.append((omega**2 + sigma**2, 2 * sigma, amplitude**2, flight.name, omega, sigma, a, b))
+    if not rows:
+        return {}
+    frequency2, damping, amplitude2 = (np.array([r[i] for r in rows]) for i in range(3))
+    spread = amplitude2.max() > 1.5 * amplitude2.min() and len(rows) >= 2
+    values = {}
+    for linear, cubic, weight, target in (("C3", "C4", 0.75, frequency2), ("C1", "C2", 0.25, damping)):
+        if linear in fixed:
+            values[linear] = fixed[linear]
+        if spread and cubic not in fixed and linear not in fixed:
+            design = np.stack([np.ones_like(amplitude2), weight * amplitude2], axis=1)
+            (values[linear], values[cubic]), *_ = np.linalg.lstsq(design, target, rcond=None)
+        else:
+            values.setdefault(cubic, fixed.get(cubic, 0.0))
+            values.setdefault(linear, float(np.mean(target - weight * values[cubic] * amplitude2)))
+    # Initial conditions with these coefficients: Eq. A2 over each flight's first
+    # period and a half only, where the integrals of the faired data are still
+    # accurate (only alpha(x1) and K remain unknown), carried back to x = 0.
+    coefficients = {c: float(values.get(c, fixed.get(c, 0.0))) for c in ("C1", "C2", "C3", "C4")}
+    early = []
+    for flight, row in zip([f for f in flights if f.name in per_flight], rows):
+        x = flight.x
+        window = x <= x[0] + 3 * np.pi / row[4]
+        early.append(flight.select(window) if window.sum() >= 4 else flight)
+    start = _eq_a2(model, early, coefficients)
+    if not start:
+        return {}
+    return {k: v for k, v in start.items() if k not in fixed}
+
+
+def _a2_system(flights):
+    """``[(f, flight, x, alpha, columns)]``: the measured angles and Eq. A2 integral
+    columns (`a2_columns`) of every flight `f` with at least 3 measured angles."""
+    system = []
+    for f, flight in enumerate(flights):
+        x, alpha = measured(flight, "alpha")
+        if len(x) >= 3:
+            system.append((f, flight, x, alpha, {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}))
+    return system
+
+
+def _eq_a2(model, flights, fixed, system=None):
+    """Eq. A2's linear least squares: C1..C4 not in `fixed` shared by `flights`, with
+    per-flight alpha(x1) and K, carried back to x = 0 (`system`: `_a2_system` of
+    `flights`, if already computed)."""
+    coefficients = ("C1", "C2", "C3", "C4")
+    free = [c for c in coefficients if c not in fixed]
+    rows, rhs, blocks = [], [], []
+    for f, flight, x, alpha, columns in _a2_system(flights) if system is None else system:
+        known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
+        local = np.zeros((len(x), 2 * len(flights)))
+        local[:, 2 * f], local[:, 2 * f + 1] = 1.0, x - x[0]
+        rows.append(np.column_stack([local] + [columns[c] for c in free]))
+        rhs.append(alpha - known)
+        blocks.append((f, flight, x[0]))
+    if not rows:
+        return {}
+    solution, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    values = {c: fixed.get(c, 0.0) for c in coefficients}
+    values.update(zip(free, solution[2 * len(flights):]))
+    if not values["C3"] > 0:  # not oscillatory: no useful estimate
+        return {}
+    start = dict(values)
+    index = np.array([f for f, _, _ in blocks])
+    a1, k = solution[2 * index], solution[2 * index + 1]
+    da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
+    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, _, x1 in blocks]))
+    for b, (_, flight, _) in enumerate(blocks):
+        start[f"alpha0[{flight.name}]"] = float(state["alpha"][b])
+        start[f"dalpha0[{flight.name}]"] = float(state["dalpha"][b])
+    return start
+
+
+def pitch_cubic_batch_start(model, x, channels, fixed) -> list[dict]:
+    """The Eq. A2 candidates (full and linear) of B flights each fitted alone, at
+    common stations `x` with every alpha measured (``channels["alpha"]``: ``(B, S)``;
+    ``fixed``: ``{base: (B,)}``), vectorised: ``[{base: (B,) values}]``, NaN where a
+    candidate is unusable (C3 <= 0). The same numbers as `pitch_cubic_start`'s first
+    two candidates for each flight (to rounding); the frequency searches, ~35 ms per
+    flight, are left to the rescue of a flight that does not converge."""
+    alpha = np.asarray(channels["alpha"], dtype=float)
+    if len(x) < 3:
+        return []
+    columns = a2_columns(x, alpha)  # (B, S) each
+    candidates = [_eq_a2_batch(model, x, alpha, columns, fixed)]
+    if not {"C2", "C4"} <= set(fixed):
+        linear = {**fixed, "C2": np.zeros(len(alpha)), "C4": np.zeros(len(alpha))}
+        candidates.append(_eq_a2_batch(model, x, alpha, columns, linear))
+    return candidates
+
+
+def _eq_a2_batch(model, x, alpha, columns, fixed):
+    """`_eq_a2` of every flight alone: its own C1..C4 (those not in `fixed`,
+    ``{base: (B,)}``), alpha(x1) and K by QR, its state carried back to x = 0."""
+    b = len(alpha)
+    coefficients = ("C1", "C2", "C3", "C4")
+    free = [c for c in coefficients if c not in fixed]
+    known = sum((fixed[c][:, None] * columns[c] for c in coefficients if c in fixed), np.zeros_like(alpha))
+    design = np.concatenate([np.ones((b, len(x), 1)), np.broadcast_to((x - x[0])[None, :, None], (b, len(x), 1)),
+                             np.stack([columns[c] for c in free], axis=2)], axis=2)
+    norms = np.linalg.norm(design, axis=1, keepdims=True)
+    norms = np.where(norms > 0, norms, 1.0)
+    q, rr = np.linalg.qr(design / norms)
+    with np.errstate(all="ignore"):
+        rhs = np.einsum("bsk,bs->bk", q, alpha - known)
+        try:
+            solution = np.linalg.solve(rr, rhs[..., None])[..., 0] / norms[:, 0, :]
+        except np.linalg.LinAlgError:
+            solution = np.stack([np.linalg.lstsq(r_, h_, rcond=None)[0] for r_, h_ in zip(rr, rhs)]) / norms[:, 0, :]
+    values = {c: fixed.get(c, None) for c in coefficients}
+    for k, c in enumerate(free):
+        values[c] = solution[:, 2 + k]
+    a1, k = solution[:, 0], solution[:, 1]
+    usable = np.isfinite(solution).all(axis=1) & (values["C3"] > 0)
+    da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
+    state = carry_back(model, {c: values[c] for c in coefficients}, {"alpha": a1, "dalpha": da1}, float(x[0]))
+    out = {c: np.where(usable, values[c], np.nan) for c in coefficients if c not in fixed}
+    out["alpha0"] = np.where(usable, state["alpha"], np.nan)
+    out["dalpha0"] = np.where(usable, state["dalpha"], np.nan)
+    return out
+
+
 MODEL = Model(
     name="pitch-cubic",
     states=("alpha", "dalpha"),
@@ -32,6 +252,8 @@ MODEL = Model(
     channels={"alpha": "alpha"},
     roles={"C1": "damping", "C2": "damping-cubic", "C3": "static", "C4": "static-cubic"},
     start=pitch_cubic_start,
+    batch_start=pitch_cubic_batch_start,
+    density_variant=pitch_cubic_density,
     units={
         "C1": "1/L",
         "C2": "1/(L deg^2)",
@@ -44,4 +266,7 @@ MODEL = Model(
         "Planar pitching motion with cubic static and damping moments, Chapman & Kirk "
         "Eq. 2: alpha'' + (C1 + C2 alpha^2) alpha' + (C3 + C4 alpha^2) alpha = 0."
     ),
+    # The paper's Gemini coefficients (case 2), run575's launch, range noise.
+    example=Example({"C1": -0.00607, "C2": 0.000105, "C3": 0.0208, "C4": -0.0000375, "alpha0": 15.0,
+                     "dalpha0": 0.3}, stations=24, length=200.0, first=5.0, noise=0.3),
 )

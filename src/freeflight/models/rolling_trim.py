@@ -36,7 +36,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._model import Model
+from .._model import Example, Model, scaled_coefficients
 
 _DEG = 180.0 / np.pi
 
@@ -134,6 +134,13 @@ MODEL = Model(
     roles={"p0": "roll-rate", "p1": "roll-acceleration", "D": "damping", "K": "static",
            "K3": "static-cubic", "trim": "trim"},
     start=rolling_trim_start,
+    # Every aerodynamic moment (static, trim, damping) is linear in K, K3 and D.
+    density_variant=scaled_coefficients(rolling_trim, ("K", "K3", "D")),
+    # Case 4's motion with a milder trim (15 deg): at case 4's own 28 deg the
+    # linear-theory start leads the corrections into a wrong minimum.
+    example=Example({"p0": 0.3, "D": 0.008, "K": 0.1, "K3": -0.03, "trim": 15.0, "theta0": 2.0, "psi0": -3.0,
+                     "phi0": 20.0, "q0": 0.02, "r0": -0.03}, stations=40, length=60.0, constants={"Ix_Iy": 1.1},
+                    noise=0.1),
     units={
         "p0": "rad/L", "p1": "rad/L^2", "D": "1/L", "K": "1/L^2", "K3": "1/L^2", "trim": "deg",
         "theta0": "deg", "psi0": "deg", "phi0": "deg", "q0": "rad/L", "r0": "rad/L",

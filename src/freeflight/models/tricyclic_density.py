@@ -25,9 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import DataError
-from .._model import Model
-from .._start import tricyclic_start
-from .tricyclic import tricyclic_terms
+from .._model import Example, Model
+from .tricyclic import tricyclic_start, tricyclic_terms
 
 _AERO = (("A1", "B1"), ("A2", "B2"), ("A3", "B3"), ("A4", "B4"))
 
@@ -80,6 +79,11 @@ MODEL = Model(
     held={"M": 0.0},
     roles={"p": "roll-rate", "B1": "damping", "B2": "static", "B3": "trim", "B4": "trim", "M": "magnus"},
     start=tricyclic_density_start,
+    # Case 3 of the paper: case 1's body through a density falling threefold.
+    example=Example({"p": 0.05, "B1": 0.004, "B2": 0.01, "B3": 0.002, "B4": -0.001, "alpha0": 5.0,
+                     "dalpha0": 0.1, "beta0": -3.0, "dbeta0": 0.2}, stations=40, length=200.0,
+                    constants={"Ix_Iy": 0.6}, profiles={"density": (np.array([0.0, 200.0]),
+                                                                    np.array([1.5, 0.5]))}, noise=0.1),
     units={
         "p": "rad/L",
         "B1": "1/L",
