@@ -254,3 +254,43 @@ def test_too_few_stations_names_the_flight():
     short = ff.Flight("short", STATIONS[:5], {"alpha": np.ones(5) * 3})
     with pytest.raises(DataError, match="short"):
         ff.fit_batch("pitch-cubic", GOOD[:1] + [short])
+
+
+def test_a_flight_of_absurd_values_fails_alone_among_many():
+    """One flight whose measurements are 1e300 among 40 good ones: it fails with its
+    own status, the others converge as they would without it (the whole batch once
+    raised LinAlgError)."""
+    good = pitch_flights(count=40, seed=7)
+    absurd = ff.Flight("absurd", STATIONS, {"alpha": np.full(STATIONS.size, 1e300)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = ff.fit_batch("pitch-cubic", good[:20] + [absurd] + good[20:])
+        alone = ff.fit_batch("pitch-cubic", good)
+    record = result["absurd"]
+    assert not record.converged and record.status in ("start-failed", "diverged", "stalled", "non-finite")
+    assert all(math.isnan(v) for v in record.values.values())
+    others = [i for i, name in enumerate(result.flights) if name != "absurd"]
+    assert result.converged[others].all()
+    assert np.all(np.abs(result.values[others] - alone.values) <= AGREE * alone.stderr)
+
+
+def test_stragglers_do_not_hold_the_queue():
+    """Flights needing many iterations (far starts, large amplitudes) finish in their
+    own time: the rest of the queue flows past them, and every flight gets what its
+    single fit gets."""
+    rng = np.random.default_rng(11)
+    flights = []
+    for i in range(12):
+        coef = {k: v * (1 + 0.1 * rng.standard_normal()) for k, v in problems.GEMINI.items()}
+        ic = {"alpha0": rng.uniform(4, 18) * rng.choice([-1, 1]), "dalpha0": rng.uniform(-0.3, 0.3)}
+        alpha = ref.trajectory_pitch_cubic(coef, ic, STATIONS) + rng.normal(0.0, 0.3, STATIONS.size)
+        flights.append(ff.Flight(f"mixed{i}", STATIONS, {"alpha": alpha}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batch = ff.fit_batch("pitch-cubic", flights, chunk_size=4)
+        singles = [ff.fit("pitch-cubic", f) for f in flights]
+    assert batch.iterations.max() >= 2 * np.median(batch.iterations)  # some stragglers
+    for i, (flight, single) in enumerate(zip(flights, singles)):
+        assert batch.converged[i] == single.converged
+        if single.converged:
+            close(batch[i].values, single, flight.name, within=2 * AGREE)

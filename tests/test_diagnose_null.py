@@ -118,3 +118,18 @@ def test_an_unconverged_base_fit_accepts_nothing_and_says_so(monkeypatch):
     assert not diagnosis.base.converged and diagnosis.final is diagnosis.base
     assert diagnosis.findings == () and diagnosis.candidates == ()
     assert any("did not converge" in n for n in diagnosis.notes)
+
+
+def test_the_base_fit_of_a_diagnosis_is_the_fit():
+    """`diagnose(...).base` is `fit(...)`: the same start, solvers and policy, hence the
+    same iterations and values."""
+    flights = three_flights(3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        diagnosis = ff.diagnose("pitch-cubic", flights, max_rounds=1)
+        fitted = ff.fit("pitch-cubic", flights)
+    base = diagnosis.base
+    assert base.iterations == fitted.iterations and base.sd_history == fitted.sd_history
+    for name, parameter in fitted.parameters.items():
+        if not parameter.fixed:
+            assert abs(base.parameters[name].value - parameter.value) <= 1e-6 * parameter.stderr

@@ -225,12 +225,17 @@ class _Starts:
         table = self.guess[rows]
         if np.all(np.isfinite(table)):
             return table[:, None, :], np.ones(len(rows), int)
+        starts = [None] * len(rows)
         batched = _batched_starts(self.plan, self.flights, np.asarray(rows), table)
         if batched is not None:
-            self.vectorised[rows] = True
-            return batched, np.full(len(rows), batched.shape[1])
-        singles = [self._single(i) for i in rows]
-        return singles, [len(c) for c in singles]
+            candidates, usable = batched
+            self.vectorised[np.asarray(rows)[usable]] = True
+            for k in np.flatnonzero(usable):
+                starts[k] = candidates[k]
+        for k, flight in enumerate(rows):
+            if starts[k] is None:
+                starts[k] = self._single(flight)
+        return starts, [len(c) for c in starts]
 
     def _single(self, flight, unguessed=False):
         guess = np.full(self.guess.shape[1], np.nan) if unguessed else self.guess[flight]

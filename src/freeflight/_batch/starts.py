@@ -30,10 +30,11 @@ def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
 
 
 def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
-    """Candidate starts ``(len(rows), K, p)`` for flights `rows` from the model's
-    vectorised start (`Model.batch_start`), or None where it does not apply (no
-    vectorised start, stations that differ, a value missing, or values too large to
-    integrate: those flights get the single fit's start, per flight).
+    """``(candidates (len(rows), K, p), usable (len(rows),))`` for flights `rows` from
+    the model's vectorised start (`Model.batch_start`), or None where it does not
+    apply (no vectorised start, stations that differ). A flight with a value missing
+    or too large to integrate is not usable (its row is NaN): it gets the single
+    fit's start, per flight.
 
     Unknowns the heuristic leaves out (or marks NaN) take the single fit's defaults:
     an observed state's initial value from the first stations, a held coefficient
@@ -49,8 +50,13 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
     if len(x) < 3 or not all(f.n_stations == len(x) and np.array_equal(f.x, x) for f in group):
         return None
     channels = {c: np.stack([f.columns[c] for f in group]) for c in model.channel_names}
-    if not all(np.all(np.isfinite(v)) and np.max(np.abs(v)) < 1e100 for v in channels.values()):
+    with np.errstate(invalid="ignore"):
+        usable = np.all([np.all(np.isfinite(v) & (np.abs(v) < 1e100), axis=1) for v in channels.values()], axis=0)
+    if not usable.any():
         return None
+    rows = np.asarray(rows)[usable]
+    channels = {c: v[usable] for c, v in channels.items()}
+    guess = guess[usable]
     fixed = {b: plan.fixed_values[rows, j] for j, b in enumerate(plan.fixed_bases)}
     try:
         with np.errstate(all="ignore"):
@@ -75,4 +81,6 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
             fill = np.where(np.isfinite(fill), fill, defaults[base])
             table[:, j] = np.where(np.isfinite(table[:, j]), table[:, j], fill)
         tables.append(table)
-    return np.stack(tables, axis=1)
+    out = np.full((len(usable), len(tables), len(plan.free_bases)), np.nan)
+    out[usable] = np.stack(tables, axis=1)
+    return out, usable
