@@ -130,17 +130,41 @@ def rk4_pitch_cubic(coef: np.ndarray, y0: np.ndarray, stations: np.ndarray, step
     return np.stack(out, axis=1)
 
 
-def monte_carlo(n: int, seed: int = 0, noise: float = 0.1, stations=None):
-    """`n` Eq. 2 flights: coefficients 10% around the Gemini truth, amplitudes 3-15 deg."""
+#: The two campaigns of B3. Homogeneous: amplitudes 3-15 deg, rates +-0.3 deg/ft, 0.1
+#: deg noise (a median 9 iterations, few stragglers). Heterogeneous, as range data
+#: come: amplitudes 4-18 deg, the same rates, 0.3 deg noise (more iterations, a tail
+#: of slow flights and some that need the single fit's start).
+CAMPAIGNS = {
+    "homogeneous": dict(amplitudes=(3.0, 15.0), rates=0.3, noise=0.1),
+    "heterogeneous": dict(amplitudes=(4.0, 18.0), rates=0.3, noise=0.3),
+}
+
+
+def monte_carlo(n: int, seed: int = 0, noise: float | None = None, stations=None, campaign: str = "homogeneous"):
+    """`n` Eq. 2 flights of a `CAMPAIGNS` entry: coefficients 10% around the Gemini
+    truth, amplitudes and initial rates uniform in the campaign's ranges, Gaussian
+    noise (`noise` overrides the campaign's). Flights whose RK4 data overflow (a start
+    beyond the angle where C3 + C4 alpha^2 turns negative) are dropped and replaced."""
     import freeflight as ff
 
+    spec = CAMPAIGNS[campaign]
+    noise = spec["noise"] if noise is None else noise
     stations = np.linspace(5.0, 200.0, 24) if stations is None else stations
     rng = np.random.default_rng(seed)
-    coef = np.array([GEMINI[c] for c in COEFFICIENTS]) * (1 + 0.1 * rng.standard_normal((n, 4)))
-    y0 = np.stack([rng.uniform(3, 15, n) * rng.choice([-1, 1], n), rng.uniform(-0.3, 0.3, n)], axis=1)
-    alpha = rk4_pitch_cubic(coef, y0, stations) + rng.normal(0.0, noise, (n, stations.size))
-    truth = np.concatenate([coef, y0], axis=1)
-    return [ff.Flight(f"mc{i:06d}", stations, {"alpha": alpha[i]}) for i in range(n)], truth
+    low, high = spec["amplitudes"]
+    flights, truths, drawn = [], [], 0
+    while len(flights) < n:
+        m = n - len(flights)
+        coef = np.array([GEMINI[c] for c in COEFFICIENTS]) * (1 + 0.1 * rng.standard_normal((m, 4)))
+        y0 = np.stack([rng.uniform(low, high, m) * rng.choice([-1, 1], m),
+                       rng.uniform(-spec["rates"], spec["rates"], m)], axis=1)
+        with np.errstate(all="ignore"):
+            alpha = rk4_pitch_cubic(coef, y0, stations) + rng.normal(0.0, noise, (m, stations.size))
+        for i in np.flatnonzero(np.all(np.isfinite(alpha) & (np.abs(alpha) < 90), axis=1)):
+            flights.append(ff.Flight(f"mc{drawn + i:06d}", stations, {"alpha": alpha[i]}))
+            truths.append(np.concatenate([coef[i], y0[i]]))
+        drawn += m
+    return flights[:n], np.array(truths[:n])
 
 
 def write(name: str, payload: dict) -> pathlib.Path:

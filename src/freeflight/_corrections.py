@@ -159,13 +159,24 @@ def _fresh(corrections: Corrections, member: Member):
 
 
 def _floor_gain(residuals, jacobian):
-    """``(||Q^T r||^2, rank)``: what the full Gauss-Newton correction would gain, and
-    the number of columns the Jacobian determines (reduced QR; a column whose diagonal
-    of R vanishes, an inert padding unknown or an undetermined one, adds nothing)."""
-    q, r = jnp.linalg.qr(jacobian)
-    diagonal = jnp.abs(jnp.diagonal(r))
-    used = diagonal > 1e-12 * jnp.max(diagonal)
-    return jnp.sum(jnp.where(used, q.T @ residuals, 0.0) ** 2), jnp.sum(used)
+    """``(||P r||^2, rank)``: what the full Gauss-Newton correction would gain (P the
+    projection onto the Jacobian's columns), and how many columns the Jacobian has.
+
+    By the normal equations and a Cholesky factor (``gain = g^T (J^T J)^-1 g``, g =
+    J^T r): the test compares the gain with 1e-6 of the sum of squares, so the
+    squared condition number (up to ~1e8 for the scaled unknowns of these fits)
+    costs nothing that matters, and it is the cheapest of the ways tried (Householder
+    QR, Gram-Schmidt) for 64 small Jacobians per pass. A zero column (an inert padding
+    unknown) adds nothing; a tiny ridge keeps an undetermined combination from
+    breaking the factor.
+    """
+    gram, projected = jacobian.T @ jacobian, jacobian.T @ residuals
+    diagonal = jnp.diagonal(gram)
+    used = diagonal > 0
+    gram = gram + jnp.diag(jnp.where(used, 1e-12 * diagonal, 1.0))
+    factor = jnp.linalg.cholesky(gram)
+    half = jax.scipy.linalg.solve_triangular(factor, projected, lower=True)
+    return jnp.sum(half**2), jnp.sum(used)
 
 
 def _status_of(result) -> jax.Array:

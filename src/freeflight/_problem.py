@@ -138,7 +138,9 @@ class Problem:
         shared_fixed = {layout.base[n]: v for n, v in layout.fixed.items() if layout.flight[n] is None}
         defaults = default_start(self.model, self.flights, shared_fixed)
         candidates = [{}]
-        if self.model.start is not None and not set(layout.free) <= set(chosen):
+        measured = np.asarray(self.data.measured)[np.asarray(self.data.mask) > 0]
+        sane = measured.size > 0 and np.max(np.abs(measured)) < 1e100  # else no heuristic: LAPACK on 1e300 complains
+        if self.model.start is not None and sane and not set(layout.free) <= set(chosen):
             try:
                 suggested = self.model.start(self.model, self.flights, shared_fixed) or {}
             except Exception as error:  # a start heuristic must never stop a fit

@@ -9,7 +9,7 @@ paper's Appendix). Each model's own heuristic lives in its model file
 - `carry_back`: a state carried from the first station back to x = 0 by RK4;
 - `extrapolate_to_origin`: the value at x = 0 of the line through the first points;
 - `oscillation_estimate`: a damped sinusoid fitted by search, common to all flights
-  and per flight;
+  and per flight (`damped_sinusoids`: per flight, many at once);
 - `matrix_pencil`, `mode_amplitudes`: exponents and amplitudes of a sum of exponentials.
 
 They take rows of flights where that is natural, so that vectorised batch starts
@@ -18,6 +18,8 @@ They take rows of flights where that is natural, so that vectorised batch starts
 
 from __future__ import annotations
 
+
+import functools
 
 import numpy as np
 
@@ -48,9 +50,26 @@ def fair(x, rows, fine=16):
         return a + dx * (b + dx * (c + dx * d))
 
     if len(rows) > 1:
-        fairing = np.stack([faired(unit) for unit in np.eye(len(x))], axis=1)  # (G, S)
-        return grid, rows @ fairing.T
+        return grid, rows @ _fairing(x.tobytes(), len(x), fine).T
     return grid, faired(rows[0])[None]
+
+
+@functools.lru_cache(maxsize=16)
+def _fairing(stations: bytes, count: int, fine: int) -> np.ndarray:
+    """The fairing matrix ``(G, S)`` of `fair` at these stations (the splines of the S
+    unit vectors; the spline is linear in the data), built once per set of stations:
+    a batch's windows of flights share it."""
+    x = np.frombuffer(stations, dtype=float, count=count)
+    grid = np.concatenate([np.linspace(x[i], x[i + 1], fine, endpoint=False) for i in range(len(x) - 1)] + [x[-1:]])
+    index = np.clip(np.searchsorted(x, grid, side="right") - 1, 0, len(x) - 2)
+    dx = grid - x[index]
+    columns = []
+    for unit in np.eye(len(x)):
+        a, b, c, d = spline_coefficients(x, unit)[index].T
+        columns.append(a + dx * (b + dx * (c + dx * d)))
+    matrix = np.stack(columns, axis=1)
+    matrix.flags.writeable = False
+    return matrix
 
 
 def cumulative(grid, values):
@@ -214,6 +233,61 @@ def _sinusoid_error(x, y, omegas, sigmas):
     det = np.where(np.abs(det) > 1e-300, det, np.inf)
     a, b = (ss * cy - cs * sy) / det, (cc * sy - cs * cy) / det
     error = (y**2).sum() - a * cy - b * sy
+    return error, a, b
+
+
+def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
+    """`oscillation_estimate`'s per-flight fit for many flights at common stations, at
+    once: ``(omega, sigma, a, b)``, each ``(B,)``, for `rows` ``(B, S)`` at `x`.
+
+    A coarser grid than `oscillation_estimate`'s (200 x 21, refined once on 21 x 21:
+    still ~17 frequencies within a one-cycle slip over the span; this is a start for
+    the corrections of one flight among thousands, where the host's time per flight
+    counts). On the shared coarse grid only the projections of the data depend on the
+    row: the best (a, b) at a grid point gains ``[cy sy] M^-1 [cy sy]^T`` over the sum
+    of squares, with the 2 x 2 matrix M of the grid point computed once for every row.
+    Measured: 0.1 ms per flight (0.5 ms on the single fit's grid with per-row normal
+    equations).
+    """
+    x, rows = np.asarray(x, dtype=float), np.asarray(rows, dtype=float)
+    span, spacing = x[-1], np.median(np.diff(x))
+    omegas = np.linspace(np.pi / span, np.pi / spacing, frequencies)
+    sigmas = np.linspace(-2.0, 2.0, dampings) / span
+    envelope = np.exp(-np.outer(sigmas, x))  # (D, n)
+    phase = np.outer(omegas, x)  # (W, n)
+    cos, sin = np.cos(phase), np.sin(phase)
+    squared = (envelope**2).T
+    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared  # (W, D)
+    det = cc * ss - cs**2
+    det = np.where(np.abs(det) > 1e-300, det, np.inf)
+    weighted = np.swapaxes(rows[:, None, :] * envelope, 1, 2)  # (B, n, D)
+    cy, sy = cos @ weighted, sin @ weighted  # (B, W, D)
+    gain = (ss / det) * cy**2 - (2 * cs / det) * cy * sy + (cc / det) * sy**2
+    index = np.argmax(gain.reshape(len(rows), -1), axis=1)
+    best_omega, best_sigma = omegas[index // dampings], sigmas[index % dampings]
+    step = np.linspace(-1.0, 1.0, fine)
+    fine_omegas = best_omega[:, None] + step * (omegas[1] - omegas[0])
+    fine_sigmas = best_sigma[:, None] + step * (sigmas[1] - sigmas[0])
+    error, a, b = _sinusoid_rows(x, rows, fine_omegas, fine_sigmas)
+    index = np.argmin(error.reshape(len(rows), -1), axis=1)
+    i, j, r = index // fine, index % fine, np.arange(len(rows))
+    return fine_omegas[r, i], fine_sigmas[r, j], a[r, i, j], b[r, i, j]
+
+
+def _sinusoid_rows(x, rows, omegas, sigmas):
+    """`_sinusoid_error` for rows ``(B, n)``, each on its own grid ``(B, W)``, ``(B,
+    D)``: squared error and amplitudes, each ``(B, W, D)`` (batched matrix products)."""
+    envelope = np.exp(-sigmas[..., None] * x)  # (B, D, n)
+    phase = omegas[..., None] * x  # (B, W, n)
+    cos, sin = np.cos(phase), np.sin(phase)
+    squared = np.swapaxes(envelope**2, -1, -2)  # (B, n, D)
+    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared
+    weighted = np.swapaxes(rows[:, None, :] * envelope, -1, -2)  # (B, n, D)
+    cy, sy = cos @ weighted, sin @ weighted
+    det = cc * ss - cs**2
+    det = np.where(np.abs(det) > 1e-300, det, np.inf)
+    a, b = (ss * cy - cs * sy) / det, (cc * sy - cs * cy) / det
+    error = np.sum(rows**2, axis=1)[:, None, None] - a * cy - b * sy
     return error, a, b
 
 

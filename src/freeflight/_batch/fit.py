@@ -35,9 +35,10 @@ DEFAULT_CHUNK = {"cpu": 64}
 DEFAULT_CHUNK_ACCELERATOR = 8192
 #: Members handed to one call of the compiled program, as a fraction of the slots: a
 #: call runs until its window is loaded, then returns (for progress and rescues),
-#: the members in progress carried into the next call. A quarter of the slots
-#: reports progress about every sixteenth of 64 x (slots / 16) members.
-WINDOW = 0.25
+#: the members in progress carried into the next call. Measured on 1,024 flights,
+#: one device: windows of 16 members cost 12% more than windows of 1,024; 64 (one
+#: per slot) reports progress every 64 flights at a cost within the noise.
+WINDOW = 1.0
 #: Flights sharing their stations with fewer others than this are fitted with their
 #: own step sequences.
 SHARED_AT_LEAST = 8
@@ -228,10 +229,10 @@ class _Starts:
         starts = [None] * len(rows)
         batched = _batched_starts(self.plan, self.flights, np.asarray(rows), table)
         if batched is not None:
-            candidates, usable = batched
+            candidates, usable, counts = batched
             self.vectorised[np.asarray(rows)[usable]] = True
             for k in np.flatnonzero(usable):
-                starts[k] = candidates[k]
+                starts[k] = candidates[k, : counts[k]]
         for k, flight in enumerate(rows):
             if starts[k] is None:
                 starts[k] = self._single(flight)
@@ -269,6 +270,7 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     residuals = np.stack([o.residuals for o in rows])
     jacobian = np.stack([o.jacobian for o in rows])
     iterations = np.array([max(int(o.count) - 1, 0) for o in rows])
+    steps = np.array([int(o.steps) for o in rows])
     n_obs = stacked.mask.reshape(n, -1).sum(axis=1).astype(int)
     started = status != _corrections.START_FAILED
     finite = started & np.all(np.isfinite(residuals), axis=1) & np.all(np.isfinite(jacobian), axis=(1, 2))
@@ -293,6 +295,7 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
         converged=_readonly(converged, bool),
         status=tuple(names_of_status),
         iterations=_readonly(iterations, int),
+        steps=_readonly(steps, int),
         sd=_readonly(sd),
         n_observations=_readonly(n_obs, int),
         fixed=types.MappingProxyType({b: _readonly(plan.fixed_values[:, j]) for j, b in enumerate(plan.fixed_bases)}),

@@ -71,7 +71,8 @@ class BatchResult:
     - `start` ``(N, p)``: the starting values used.
     - `covariance` ``(N, p, p)``: NaN where not converged.
     - `converged` ``(N,)`` bool, `status` (``"converged"``, ``"max-iterations"``,
-      ``"diverged"``, ``"start-failed"``), `iterations` ``(N,)`` (solver steps),
+      ``"diverged"``, ``"start-failed"``, ...), `iterations` ``(N,)`` (accepted
+      corrections), `steps` ``(N,)`` (solver steps, rejected ones included),
       `sd` ``(N,)`` (sqrt(SSR / (n - p)) at the best iterate, deg), `n_observations`.
     - `fixed`: ``{base: (N,) values}`` of the fixed parameters.
     - `info`: how the batch ran: seconds, ``chunks`` (calls of the compiled
@@ -94,6 +95,7 @@ class BatchResult:
     n_observations: np.ndarray
     fixed: Mapping[str, np.ndarray]
     info: Mapping[str, object]
+    steps: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.flights)

@@ -30,11 +30,13 @@ def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
 
 
 def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
-    """``(candidates (len(rows), K, p), usable (len(rows),))`` for flights `rows` from
-    the model's vectorised start (`Model.batch_start`), or None where it does not
-    apply (no vectorised start, stations that differ). A flight with a value missing
-    or too large to integrate is not usable (its row is NaN): it gets the single
-    fit's start, per flight.
+    """``(candidates (len(rows), K, p), usable (len(rows),), counts (len(rows),))``
+    for flights `rows` from the model's vectorised start (`Model.batch_start`), or
+    None where it does not apply (no vectorised start, stations that differ). A
+    flight with a value missing or too large to integrate is not usable (its row is
+    NaN): it gets the single fit's start, per flight. Each flight's candidates that
+    the heuristic marks unusable (a NaN value) come last, past its count, and are
+    never evaluated.
 
     Unknowns the heuristic leaves out (or marks NaN) take the single fit's defaults:
     an observed state's initial value from the first stations, a held coefficient
@@ -73,14 +75,28 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
             defaults[base] = extrapolate_to_origin(x, channels[observed[base]])
         else:
             defaults[base] = np.full(len(rows), model.held.get(base, 0.0))
-    tables = []
+    tables, sound = [], []
     for candidate in candidates:
         table = guess.copy()
+        ok = np.ones(len(rows), bool)
         for j, base in enumerate(plan.free_bases):
-            fill = np.asarray(candidate.get(base, defaults[base]), dtype=float)
-            fill = np.where(np.isfinite(fill), fill, defaults[base])
+            if base in candidate:
+                fill = np.broadcast_to(np.asarray(candidate[base], dtype=float), (len(rows),))
+                ok &= np.isfinite(fill) | np.isfinite(table[:, j])
+            else:
+                fill = defaults[base]
             table[:, j] = np.where(np.isfinite(table[:, j]), table[:, j], fill)
         tables.append(table)
-    out = np.full((len(usable), len(tables), len(plan.free_bases)), np.nan)
-    out[usable] = np.stack(tables, axis=1)
-    return out, usable
+        sound.append(ok)
+    # Each flight's sound candidates first (a NaN value marks a candidate unusable for
+    # that flight); a flight with none keeps the first, filled with the defaults.
+    tables, sound = np.stack(tables, axis=1), np.stack(sound, axis=1)  # (B, K, p), (B, K)
+    order = np.argsort(~sound, axis=1, kind="stable")
+    tables = np.take_along_axis(tables, order[:, :, None], axis=1)
+    counts = np.maximum(sound.sum(axis=1), 1)
+    tables = np.where(np.isfinite(tables), tables, np.stack([defaults[b] for b in plan.free_bases], axis=1)[:, None])
+    out = np.full((len(usable), len(candidates), len(plan.free_bases)), np.nan)
+    out[usable] = tables
+    count = np.zeros(len(usable), int)
+    count[usable] = counts
+    return out, usable, count

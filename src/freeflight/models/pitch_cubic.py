@@ -31,7 +31,7 @@ import functools
 import numpy as np
 
 from .._model import Example, Model
-from .._start import carry_back, cumulative, fair, measured, oscillation_estimate
+from .._start import carry_back, cumulative, damped_sinusoids, fair, measured, oscillation_estimate
 
 
 def pitch_cubic(x, state, coef, inputs):
@@ -196,20 +196,35 @@ def _eq_a2(model, flights, fixed, system=None):
 
 
 def pitch_cubic_batch_start(model, x, channels, fixed) -> list[dict]:
-    """The Eq. A2 candidates (full and linear) of B flights each fitted alone, at
-    common stations `x` with every alpha measured (``channels["alpha"]``: ``(B, S)``;
-    ``fixed``: ``{base: (B,)}``), vectorised: ``[{base: (B,) values}]``, NaN where a
-    candidate is unusable (C3 <= 0). The same numbers as `pitch_cubic_start`'s first
-    two candidates for each flight (to rounding); the frequency searches, ~35 ms per
-    flight, are left to the rescue of a flight that does not converge."""
+    """Start candidates of B flights each fitted alone, at common stations `x` with
+    every alpha measured (``channels["alpha"]``: ``(B, S)``; ``fixed``: ``{base:
+    (B,)}``), vectorised: ``[{base: (B,) values}]``, NaN where a candidate is unusable
+    for a flight (C3 <= 0): Eq. A2's linear solution (C2 = C4 = 0) and each flight's
+    damped sinusoid (`pitch_cubic_start`'s second and third candidates, to rounding).
+
+    Not the full Eq. A2 solution: on single noisy flights the integrals of alpha^3
+    make its C4 wild (a restoring moment vanishing within 1.5 times the flight's own
+    angles in 37% of 4-18 deg flights with 0.3 deg noise), and such a motion, whose
+    integration its batch shares, takes tiny steps until it blows up. Measured on
+    4,000 flights of each B3 campaign: the same convergence (4,000 and 3,995 of 4,000)
+    and accuracy, 12-14% more fits per second without it. A flight that does not
+    converge is refitted from the single fit's candidates, which include it.
+    """
     alpha = np.asarray(channels["alpha"], dtype=float)
     if len(x) < 3:
         return []
-    columns = a2_columns(x, alpha)  # (B, S) each
-    candidates = [_eq_a2_batch(model, x, alpha, columns, fixed)]
+    candidates = []
     if not {"C2", "C4"} <= set(fixed):
         linear = {**fixed, "C2": np.zeros(len(alpha)), "C4": np.zeros(len(alpha))}
-        candidates.append(_eq_a2_batch(model, x, alpha, columns, linear))
+        candidates.append(_eq_a2_batch(model, x, alpha, a2_columns(x, alpha), linear))
+        # Each flight's damped sinusoid: where noise spoils the integrals of Eq. A2
+        # (0.3 deg on 3-deg motion), the frequency still starts the corrections well.
+        omega, sigma, a, b = damped_sinusoids(x, alpha)
+        oscillation = {"C1": 2 * sigma, "C2": np.zeros(len(alpha)), "C3": omega**2 + sigma**2,
+                       "C4": np.zeros(len(alpha)), "alpha0": a, "dalpha0": -sigma * a + omega * b}
+        candidates.append({k: v for k, v in oscillation.items() if k not in fixed})
+    else:  # the nonlinear terms are fixed: Eq. A2 with them is the linear solution
+        candidates.append(_eq_a2_batch(model, x, alpha, a2_columns(x, alpha), fixed))
     return candidates
 
 
