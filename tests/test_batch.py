@@ -155,15 +155,21 @@ def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
         warnings.simplefilter("ignore")
         assert len(jax.devices()) == 2, jax.devices()
         result = ff.fit_batch("pitch-cubic", ff.read_flights({str(data)!r}), chunk_size=64, rescue=False)
+        # Gauss-Newton's SVDs on both devices at once (batched, they deadlocked on
+        # the second or third call): `policy.MinimumNorm` makes one per member.
+        few = ff.read_flights({str(data)!r})[:64]
+        svd = [int(ff.fit_batch("pitch-cubic", few, chunk_size=32, rescue=False,
+                                solver="damped-gauss-newton").converged.sum()) for _ in range(3)]
         print(json.dumps({{"values": result.best.tolist(), "status": list(result.status),
-                          "devices": result.info["devices"]}}))
+                          "devices": result.info["devices"], "svd": svd}}))
     """)
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("XLA_FLAGS", None)
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
+    assert out["svd"][0] > 0.95 * 64 and len(set(out["svd"])) == 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         one = ff.fit_batch("pitch-cubic", SHARDED, chunk_size=64, rescue=False)

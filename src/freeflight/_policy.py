@@ -90,19 +90,57 @@ class TrustRegion(optx.ClassicalTrustRegion):
         return step_size, accept | negligible, result, new_state
 
 
+@jax.custom_batching.custom_vmap
+def _svd(matrix):
+    return tuple(jnp.linalg.svd(matrix, full_matrices=False))
+
+
+@_svd.def_vmap
+def _svd_of_each(axis_size, in_batched, matrix):
+    if not in_batched[0]:
+        matrix = jnp.broadcast_to(matrix, (axis_size,) + matrix.shape)
+    return jax.lax.map(_svd, matrix), (True, True, True)
+
+
+class MinimumNorm(lx.AbstractLinearSolver):
+    """The minimum-norm least-squares solution by SVD (as `lx.SVD`, same cutoff),
+    for flat vectors; under `vmap` one LAPACK call per member (`lax.map`): jaxlib's
+    batched SVD blocks XLA's CPU pool threads while it waits, and two devices
+    running it at once (`fit_batch` on two cores) deadlocked."""
+
+    def init(self, operator, options):
+        return _svd(operator.as_matrix())
+
+    def compute(self, state, vector, options):
+        u, s, vt = state
+        mask = s > jnp.finfo(s.dtype).eps * max(u.shape[0], vt.shape[1]) * s[0]
+        inverse = jnp.where(mask, 1.0 / jnp.where(mask, s, 1.0), 0.0)
+        return vt.T @ (inverse * (u.T @ vector)), lx.RESULTS.successful, {"rank": jnp.sum(mask)}
+
+    def transpose(self, state, options):
+        u, s, vt = state
+        return (vt.T, s, u.T), {}
+
+    def conj(self, state, options):
+        return state, {}
+
+    def assume_full_rank(self):
+        return False
+
+
 class DampedGaussNewton(optx.AbstractGaussNewton):
     """Gauss-Newton corrections with a backtracking (Armijo) line search.
 
     The paper's full Gauss-Newton step is tried first at every iteration; if it does
     not reduce the sum of squares enough, or its integration fails, it is halved
-    until it does. Assembled from optimistix parts: `NewtonDescent` (by SVD, so that
+    until it does. Assembled from optimistix parts: `NewtonDescent` (by SVD, `MinimumNorm`, so that
     an unknown with a zero Jacobian column stays where it is) + `BacktrackingArmijo`.
     """
 
     rtol: float
     atol: float
     norm: Callable = optx.max_norm
-    descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
+    descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=MinimumNorm())
     search: optx.BacktrackingArmijo = optx.BacktrackingArmijo(decrease_factor=0.5, slope=0.1)
     verbose: Callable = _silent
 
@@ -138,7 +176,7 @@ def _solver(name):
     elif name == "damped-gauss-newton":
         chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL)
     elif name == "gauss-newton":
-        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=lx.SVD())
+        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=MinimumNorm())
     else:
         raise ValueError(f"unknown solver {name!r}; use one of {', '.join(SOLVERS)}")
     return jax.tree.map(lambda leaf: float(leaf) if eqx.is_array(leaf) and leaf.ndim == 0 else leaf, chosen)

@@ -212,12 +212,6 @@ def over_flights(function, *arrays):
     return jax.vmap(function)(*arrays)
 
 
-def observe_flights(model: Model, integrator: Integrator, coefficients, initial, data: FlightArrays):
-    """All flights at once (`over_flights`): observed channels ``(F, S, C)``."""
-    solve = lambda c, y0, x, k, kn, sp: solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]  # noqa: E731
-    return over_flights(solve, coefficients, initial, data.x, data.constants, data.knots, data.splines)
-
-
 _solve_flight = eqx.filter_jit(solve_flight)
 
 
