@@ -1,14 +1,16 @@
 """B3: batch throughput, N independent Eq. 2 flights fitted by `freeflight.fit_batch`.
 
-Each N runs in its own process (peak memory is a per-process figure: RSS, which
-sees XLA's buffers where tracemalloc would not): the flights are generated (a
-NumPy RK4, not timed), the batch program is compiled on a first batch of the same
-chunk shape, then the full batch is timed from flights to results, starting
-values included. Flights: coefficients 10% around the Gemini truth, amplitudes
-3-15 deg, 24 stations over 5-200 ft, 0.1 deg noise; 6 unknowns each. Side by side,
-what a user would otherwise write: a loop of `freeflight.fit` (40 flights) and a
-loop of SciPy's Levenberg-Marquardt with finite differences (5 flights), from the
-same starting values.
+Each N and campaign runs in its own process (peak memory is a per-process figure:
+RSS, which sees XLA's buffers where tracemalloc would not), the two campaigns
+alternating: the flights are generated (a NumPy RK4, not timed), the batch program
+is compiled on a first batch, then the full batch is timed from flights to results,
+starting values included. Flights (`_common.CAMPAIGNS`): coefficients 10% around the
+Gemini truth, 24 stations over 5-200 ft, 6 unknowns each; *homogeneous*: amplitudes
+3-15 deg, 0.1 deg noise; *heterogeneous*: amplitudes 4-18 deg, 0.3 deg noise (more
+iterations, a tail of slow flights). Side by side, what a user would otherwise
+write: a loop of `freeflight.fit` (40 flights) and a loop of SciPy's
+Levenberg-Marquardt with finite differences (5 flights), from the same starting
+values.
 
 The floor: the floating-point work of the forward-mode integrations of one fit,
 
@@ -26,7 +28,7 @@ processes, each pinned to one core and fitting half of the flights, started
 together after compiling.
 
 Usage: ``python benchmarks/b3_throughput.py [--sizes 1 10 100 1000 10000] [--devices 1 2] [--processes 1]
-[--chunk N] [--quick]``
+[--campaigns homogeneous heterogeneous] [--chunk N] [--quick]``
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ def _seconds(function) -> float:
 
 
 def worker(n: int, chunk: int | None, seed: int, part: int = 0, parts: int = 1, barrier: str | None = None,
-           devices: int = 1) -> dict:
+           devices: int = 1, campaign: str = "homogeneous") -> dict:
     """Fit flights ``part::parts`` of the N generated (all of them for one process)
     on `devices` CPU devices (`freeflight.use_cpu_cores`).
 
@@ -112,7 +114,7 @@ def worker(n: int, chunk: int | None, seed: int, part: int = 0, parts: int = 1, 
     import jax
 
     warnings.simplefilter("ignore")
-    flights, truth = C.monte_carlo(n, seed=seed)
+    flights, truth = C.monte_carlo(n, seed=seed, campaign=campaign)
     flights, truth = flights[part::parts], truth[part::parts]
     devices = len(jax.devices())
     per_call = (chunk or ff._batch.DEFAULT_CHUNK.get(jax.devices()[0].platform, ff._batch.DEFAULT_CHUNK_ACCELERATOR))
@@ -136,13 +138,15 @@ def worker(n: int, chunk: int | None, seed: int, part: int = 0, parts: int = 1, 
         "cpu_seconds": cpu, "fits_per_second": len(flights) / wall, "peak_rss_mb": C.peak_rss_mb(),
         "converged": int(ok.sum()), "median_iterations": float(np.median(result.iterations)),
         "max_iterations": int(result.iterations.max()), "mean_iterations": float(np.mean(result.iterations)),
+        "mean_steps": float(np.mean(result.steps)), "campaign": campaign, "calls": result.info["chunks"],
         "modes": sorted(set(result.info["modes"])), "rescued": result.info["rescued"],
         "warm_up_s": compile_and_first, "within_3_stderr": float(np.mean(pull < 3)) if pull.size else float("nan"),
         "start_time": start_time, "end_time": start_time + wall,
     }
 
 
-def run_processes(n: int, processes: int, devices: int, chunk: int | None, seed: int) -> dict:
+def run_processes(n: int, processes: int, devices: int, chunk: int | None, seed: int,
+                  campaign: str = "homogeneous") -> dict:
     """One B3 row: `processes` worker processes (each pinned to a core when there
     are several) fitting their shares of the same N flights side by side; the
     time is from their common start to the last one's end."""
@@ -153,7 +157,8 @@ def run_processes(n: int, processes: int, devices: int, chunk: int | None, seed:
         running = []
         for part in range(processes):
             command = [sys.executable, __file__, "--worker", str(n), "--seed", str(seed), "--part", str(part),
-                       "--parts", str(processes), "--barrier", barrier, "--devices", str(devices)]
+                       "--parts", str(processes), "--barrier", barrier, "--devices", str(devices),
+                       "--campaigns", campaign]
             if chunk:
                 command += ["--chunk", str(chunk)]
             running.append(subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -173,12 +178,14 @@ def run_processes(n: int, processes: int, devices: int, chunk: int | None, seed:
     wall = max(r["end_time"] for r in parts) - min(r["start_time"] for r in parts)
     weights = np.array([r["n"] for r in parts], dtype=float) / n
     row = {
-        "n": n, "processes": processes, "devices": devices, "chunk_size": parts[0]["chunk_size"], "seconds": wall,
+        "n": n, "campaign": campaign, "processes": processes, "devices": devices,
+        "chunk_size": parts[0]["chunk_size"], "seconds": wall,
         "cpu_seconds": sum(r["cpu_seconds"] for r in parts), "fits_per_second": n / wall,
         "peak_rss_mb": sum(r["peak_rss_mb"] for r in parts), "converged": sum(r["converged"] for r in parts),
         "median_iterations": float(np.median([r["median_iterations"] for r in parts])),
         "max_iterations": max(r["max_iterations"] for r in parts),
         "mean_iterations": float(np.dot(weights, [r["mean_iterations"] for r in parts])),
+        "mean_steps": float(np.dot(weights, [r["mean_steps"] for r in parts])),
         "modes": sorted({m for r in parts for m in r["modes"]}), "rescued": sum(r["rescued"] for r in parts),
         "warm_up_s": max(r["warm_up_s"] for r in parts),
         "within_3_stderr": float(np.dot(weights, [r["within_3_stderr"] for r in parts])),
@@ -229,13 +236,15 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--processes", type=int, nargs="+", default=[1],
                         help="worker processes, each pinned to a core and fitting its share (default: 1)")
+    parser.add_argument("--campaigns", nargs="+", default=list(C.CAMPAIGNS), choices=list(C.CAMPAIGNS),
+                        help="flight campaigns, each N run for every one in turn (default: both)")
     parser.add_argument("--part", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--parts", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--barrier", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker is not None:
         print(json.dumps(worker(args.worker, args.chunk, args.seed, args.part, args.parts, args.barrier,
-                                args.devices[0])))
+                                args.devices[0], args.campaigns[0])))
         return
     if args.loops:
         print(json.dumps(loops(seed=args.seed)))
@@ -247,11 +256,16 @@ def main(argv=None):
             for n in sizes:
                 if (processes > 1 or devices > 1) and n < 1000:  # pays off for large batches only
                     continue
-                row = run_processes(n, processes, devices, args.chunk, args.seed)
-                rows.append(row)
-                print(f"  N = {n:6d}, {processes} process(es) x {row['devices']} device(s): "
-                      f"{row['fits_per_second']:8.1f} fits/s, peak RSS {row['peak_rss_mb']:.0f} MB, "
-                      f"{row['converged']} converged", flush=True)
+                for campaign in args.campaigns:  # side by side: the machine's load drifts slowly
+                    row = run_processes(n, processes, devices, args.chunk, args.seed, campaign)
+                    rows.append(row)
+                    print(f"  N = {n:6d}, {campaign:13s}, {processes} process(es) x {row['devices']} device(s): "
+                          f"{row['fits_per_second']:8.1f} fits/s, peak RSS {row['peak_rss_mb']:.0f} MB, "
+                          f"{row['converged']} converged, mean steps {row['mean_steps']:.1f}", flush=True)
+    for row in rows:  # heterogeneous throughput against the homogeneous of the same N and devices
+        same = [r for r in rows if r["campaign"] == "homogeneous" and r["n"] == row["n"]
+                and r["devices"] == row["devices"] and r["processes"] == row["processes"]]
+        row["of_homogeneous"] = row["fits_per_second"] / same[0]["fits_per_second"] if same else float("nan")
     done = subprocess.run([sys.executable, __file__, "--loops", "--seed", str(args.seed)], capture_output=True,
                           text=True)
     if done.returncode:
@@ -266,16 +280,17 @@ def main(argv=None):
     per_evaluation = flops_per_evaluation(steps)
     gflops = matmul_gflops()
     for row in rows:
-        evaluations = row["mean_iterations"] + 2  # + the two Eq. A2 candidates (the start is one)
+        evaluations = row["mean_steps"] + 2  # solver steps + the two start candidates of the batch start
         row["floor_mflop_per_fit"] = evaluations * per_evaluation / 1e6
         row["achieved_mflops"] = row["floor_mflop_per_fit"] * row["fits_per_second"]
         # The floor in time: the integrations' flops at the machine's matmul rate.
         row["floor_fits_per_second"] = gflops * 1e3 / row["floor_mflop_per_fit"]
         row["times_floor"] = row["floor_fits_per_second"] / row["fits_per_second"]
-    columns = ["n", "processes", "devices", "chunk_size", "seconds", "fits_per_second", "peak_rss_mb", "converged",
-               "median_iterations", "max_iterations", "floor_mflop_per_fit", "achieved_mflops",
+    columns = ["n", "campaign", "processes", "devices", "chunk_size", "seconds", "fits_per_second",
+               "of_homogeneous", "peak_rss_mb", "converged", "median_iterations", "max_iterations", "mean_steps",
                "floor_fits_per_second", "times_floor"]
-    print(C.table(rows, columns, "B3: batch throughput (goal: >= 1,000 fits/s at N = 10,000, < 2 GB)"))
+    print(C.table(rows, columns, "B3: batch throughput (goals: >= 1,000 fits/s at N = 10,000, < 2 GB, for both "
+                                 "campaigns; heterogeneous >= 0.75 of homogeneous)"))
     print(f"\nfloor: {steps} Tsit5 steps x {STAGES} stages x ({RHS_FLOPS} + 6 x {JVP_FLOPS}) flops + update "
           f"= {per_evaluation / 1e3:.0f} kflop per forward-mode evaluation")
     print(f"machine: {gflops:.1f} GFLOP/s float64 on a {1500}x{1500} NumPy matrix product")

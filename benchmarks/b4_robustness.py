@@ -11,10 +11,10 @@ on the paper's case 1 (one tricyclic flight, exact data, 9 unknowns) and case 2
 
 A start succeeds when the solver reports convergence and every unknown ends within
 1% of its standard error (or 1e-4 relative) of the minimum found from the truth, at
-a sum of squares no larger. All starts of a variant run as one batch
-(`freeflight._batch.solve_members`, each start its own member, flights integrated
-each with its own steps). Integration tolerance 1e-6 by default, as in the
-measurements quoted in the issue.
+a sum of squares no larger. All starts of a variant queue through the one
+differential-corrections core (`freeflight._corrections`, each start its own member,
+flights integrated each with its own steps). Integration tolerance 1e-6 by default,
+as in the measurements quoted in the issue.
 
 Two rates per variant:
 
@@ -45,21 +45,27 @@ else:
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={_count}"
 
+import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import _common as C
 import freeflight as ff
-from freeflight._batch import STATUS, Kernel, Members, run_members
-from freeflight._simulate import FlightArrays
+from freeflight import _corrections, _policy
+from freeflight._evaluate import Evaluation
 
 JACOBIANS = ("forward", 1e-3, 1e-6, 1e-8)
-#: Termination of the corrections (scaled unknowns): stricter than fit_batch's
+#: Termination of the corrections (scaled unknowns): stricter than the policy's
 #: 1e-5, so that "reached the minimum" is decided by the tolerance below, not by
 #: where a solver happened to stop.
 TERMINATION = 1e-8
-SOLVERS = (("levenberg-marquardt", True), ("plain gauss-newton", False))
+SOLVERS = (("levenberg-marquardt", "levenberg-marquardt"), ("plain gauss-newton", "gauss-newton"))
+
+
+def strict(name):
+    """The policy's solver `name` with the stricter termination."""
+    solver = _policy.solver(name)
+    return eqx.tree_at(lambda s: (s.rtol, s.atol), solver, (TERMINATION, TERMINATION))
 
 
 def cases():
@@ -72,14 +78,18 @@ def cases():
     return [case1, case2]
 
 
-def members(problem, starts: np.ndarray) -> Members:
-    """`starts` (B, p) of one problem as B members sharing its data."""
-    arrays = problem.arrays(starts[0], np.ones(starts.shape[1]))
-    b = len(starts)
-    data = FlightArrays(*(jnp.broadcast_to(a[None], (b,) + a.shape) for a in (
-        arrays.data.x, arrays.data.measured, arrays.data.mask, arrays.data.constants, arrays.data.knots,
-        arrays.data.splines)))
-    return Members(jnp.asarray(starts), jnp.broadcast_to(arrays.fixed[None], (b,) + arrays.fixed.shape), data)
+def solve(problem, jacobian, solver, starts, max_iterations):
+    """Every start (B, p) of one problem its own member, queued through the core on
+    every device; ``{"theta", "status", "residuals", "iterations"}`` arrays in order."""
+    corrections = _corrections.Corrections(Evaluation(problem.model, problem.integrator, jacobian=jacobian),
+                                           strict(solver), slots=8, window=8, max_steps=max_iterations)
+    members = [problem.member(s) for s in starts]
+    out = _corrections.run(corrections, range(len(starts)), lambda ids: _corrections.stack([members[i] for i in ids]),
+                           devices=jax.devices())
+    rows = [out[i] for i in range(len(starts))]
+    return {"theta": np.stack([r.theta for r in rows]), "status": np.array([int(r.status) for r in rows]),
+            "residuals": np.stack([r.residuals for r in rows]),
+            "iterations": np.array([max(int(r.count) - 1, 0) for r in rows])}
 
 
 def main(argv=None):
@@ -110,12 +120,7 @@ def main(argv=None):
         own_ok = own.converged and bool(np.all(np.abs(own.free_values - minimum) <= tolerance))
         own_ok = own_ok and own.ssr <= best_ssr * (1 + 1e-6) + 1e-12
         print(f"{label}: {len(names)} unknowns; freeflight's own start reaches the minimum: {own_ok}", flush=True)
-        slots = (np.asarray(problem.layout.coefficient_slots), np.asarray(problem.layout.initial_slots))
-        count = len(jax.devices())
-        data_start = np.repeat(problem.starting_values(None)[None], count, axis=0)
-
-        def run(kernel, starts):
-            return run_members(kernel, members(problem, starts), slots, max_iterations=args.max_iterations)
+        data_start = problem.starting_values(None)[None]
 
         def success(out):
             ssr = np.sum(out["residuals"] ** 2, axis=1)
@@ -127,20 +132,17 @@ def main(argv=None):
         for spread in (0.2, 0.5):
             rng = np.random.default_rng(int(spread * 100))
             starts = truth_vector * (1 + rng.uniform(-spread, spread, (n_starts, len(names))))
-            if n_starts % count:  # pad to a multiple of the devices (extra rows ignored)
-                starts = np.concatenate([starts, np.repeat(starts[:1], count - n_starts % count, axis=0)])
-            for solver, damped in SOLVERS:
+            for solver, name in SOLVERS:
                 for jacobian in JACOBIANS:
-                    kernel = Kernel(model, integrator, shared_steps=False, jacobian=jacobian, damped=damped,
-                                    rtol=TERMINATION, atol=TERMINATION)
                     began = time.perf_counter()
-                    out = {k: v[:n_starts] for k, v in run(kernel, starts).items()}
+                    out = solve(problem, jacobian, name, starts, args.max_iterations)
                     seconds = time.perf_counter() - began
                     converged, reached = success(out)
-                    _, restart_reaches = success({k: v[:1] for k, v in run(kernel, data_start).items()})
+                    _, restart_reaches = success(solve(problem, jacobian, name, data_start, args.max_iterations))
                     restarted = ~converged  # what fit(guess=start) redoes from the data-based start
                     with_restart = reached | (restarted & bool(restart_reaches[0]))
-                    statuses = {STATUS[k]: int(np.sum(out["status"] == k)) for k in range(len(STATUS))}
+                    statuses = {_corrections.STATUS[k]: int(np.sum(out["status"] == k))
+                                for k in range(len(_corrections.STATUS))}
                     elsewhere = converged & ~reached
                     distance = np.max(np.abs(out["theta"] - minimum) / np.where(stderr > 0, stderr, 1.0), axis=1)
                     row = {"case": label, "spread": f"+/-{spread:.0%}", "solver": solver,

@@ -61,7 +61,8 @@ class Corrections:
     """A compiled differential-corrections program (static: a new one compiles anew).
 
     - `evaluation`: the model, its integration and how members are evaluated.
-    - `solver`: a solver name of `policy.SOLVERS` (not ``"auto"``).
+    - `solver`: a solver name of `policy.SOLVERS` (not ``"auto"``), or an optimistix
+      least-squares solver (e.g. one with other tolerances, for a study).
     - `slots`: members solved side by side (1: no `vmap` at all).
     - `window`: members handed to one call of the program.
     - `max_steps`: optimistix steps per member (candidate evaluations not counted).
@@ -70,7 +71,7 @@ class Corrections:
     """
 
     evaluation: Evaluation
-    solver: str = "levenberg-marquardt"
+    solver: str | optx.AbstractLeastSquaresSolver = "levenberg-marquardt"
     slots: int = 1
     window: int = 1
     max_steps: int = policy.MAX_ITERATIONS
@@ -83,7 +84,7 @@ class Corrections:
 
     @functools.cached_property
     def optimistix(self) -> optx.AbstractLeastSquaresSolver:
-        return policy.solver(self.solver)
+        return policy.solver(self.solver) if isinstance(self.solver, str) else self.solver
 
     @property
     def floor(self) -> float:
