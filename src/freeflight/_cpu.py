@@ -42,8 +42,8 @@ def quiet_scheduler() -> bool:
 def use_cpu_cores(count: int | None = None) -> int:
     """Make `count` CPU cores JAX devices (default: every core this process may use).
 
-    XLA runs a compiled call on one core; `fit_batch` splits each chunk over
-    ``jax.devices()`` and runs the blocks side by side, one thread per device, so
+    XLA runs a compiled call on one core; `fit_batch` splits the flights over
+    ``jax.devices()`` and runs one queue per device, each from its own thread, so
     with every core a device it uses every core (measured on the 2-core benchmark
     machine: 1.4-1.5x the fits per second of one device; B3 in
     benchmarks/README.md). It is JAX's ``jax_num_cpu_devices`` setting (the same as

@@ -3,7 +3,8 @@
 Each iteration integrates the equations of motion, takes the forward-mode Jacobian of
 every observed channel at every station with respect to every unknown, and solves the
 linearised least-squares problem for the corrections (the paper's Eq. 3-8; optimistix
-solves it by QR rather than by forming the normal equations of Eq. 7).
+solves it by QR, or by SVD for the Gauss-Newton solvers, rather than by forming the
+normal equations of Eq. 7).
 
 A fit is one member of the differential corrections of `freeflight._corrections`,
 with the numerical policy of `freeflight._policy` (the same for `fit_batch` and

@@ -26,8 +26,8 @@ rounds are done. The first round alone bounds the chance of any false finding on
 correctly specified model by alpha (Bonferroni); each later round is reached only
 after an adoption.
 
-Candidates are independent refits, run together in fixed-size vmapped batches
-(`batch.refit_many`): every built-in candidate of a round uses one extended model
+Candidates are independent refits, run together through the corrections core
+(`batch.refit_many`: a queue over four slots): every built-in candidate of a round uses one extended model
 (`variants.extended`) so that all of them, whatever they free, share one compiled
 solve.
 """
