@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -180,6 +181,32 @@ def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
     # `policy.RESOLUTION` standard errors of its minimum, in either company.
     within = 2 * policy.RESOLUTION
     assert np.all(np.abs(np.array(out["values"])[ok] - one.values[ok]) <= within * one.stderr[ok])
+
+
+LAPACK = re.compile(r"^\s*(?P<out>[^=\n]*) = (svd|qr|geqrf|householder_product|cholesky|lu|eigh|triangular_solve)[\[ ]",
+                    re.M)
+
+
+@pytest.mark.parametrize("solver", ["levenberg-marquardt", "damped-gauss-newton", "gauss-newton"])
+def test_the_batched_corrections_make_one_lapack_call_per_member(solver):
+    """Every factorisation inside the corrections of a batch runs per member
+    (`policy.per_member`): jaxlib's batched LAPACK kernels, run on two devices at
+    once, deadlocked (see `SHARDED`). The jaxpr of a 4-slot program holds no
+    factorisation with a batch axis (outputs of at most 2 dimensions)."""
+    import equinox as eqx
+
+    from freeflight import _corrections, _fit
+
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), ff.Flights(SHARDED[:1]))
+    corrections = _fit.corrections(problem, solver, 5, slots=4)
+    window = _corrections.stack([problem.member(problem.start_candidates())] * 4)
+    slots = _corrections._idle_slots(corrections, window)
+    jaxpr = str(eqx.filter_make_jaxpr(lambda *a: _corrections._run_window(corrections, *a))(
+        slots, window, np.arange(4), np.asarray(4), np.asarray(True))[0])
+    calls = [m.group("out") for m in LAPACK.finditer(jaxpr)]
+    assert calls, "no factorisation found: the pattern no longer matches the jaxpr"
+    shapes = [shape for out in calls for shape in re.findall(r"f64\[([\d,]*)\]", out)]
+    assert max(len(shape.split(",")) for shape in shapes) <= 2, calls
 
 
 def test_use_cpu_cores_after_jax_started_names_the_problem():

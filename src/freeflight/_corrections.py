@@ -159,6 +159,7 @@ def _fresh(corrections: Corrections, member: Member):
     return eqx.partition(state, eqx.is_array)
 
 
+@policy.per_member
 def _floor_gain(residuals, jacobian):
     """``(||P r||^2, rank)``: what the full Gauss-Newton correction would gain (P the
     projection onto the Jacobian's columns), and how many columns the Jacobian has.
@@ -167,7 +168,7 @@ def _floor_gain(residuals, jacobian):
     J^T r): the test compares the gain with 1e-6 of the sum of squares, so the
     squared condition number (up to ~1e8 for the scaled unknowns of these fits)
     costs nothing that matters, and it is the cheapest of the ways tried (Householder
-    QR, Gram-Schmidt) for 64 small Jacobians per pass. A zero column (an inert padding
+    QR, Gram-Schmidt). One Cholesky per member (`policy.per_member`). A zero column (an inert padding
     unknown) adds nothing; a tiny ridge keeps an undetermined combination from
     breaking the factor.
     """

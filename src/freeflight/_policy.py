@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
 #: Termination of the corrections (optimistix's Cauchy criterion, max norm), on the
@@ -90,36 +91,58 @@ class TrustRegion(optx.ClassicalTrustRegion):
         return step_size, accept | negligible, result, new_state
 
 
-@jax.custom_batching.custom_vmap
-def _svd(matrix):
-    return tuple(jnp.linalg.svd(matrix, full_matrices=False))
+def per_member(function: Callable) -> Callable:
+    """`function` (of arrays) whose batched form under `vmap` calls it once per
+    member (`lax.map`) instead of once on the batch.
+
+    For the linear algebra inside the corrections: jaxlib's batched LAPACK kernels
+    (QR, Cholesky, SVD) split the batch over XLA's CPU thread pool and block a pool
+    thread until the parts are done; two devices doing so at once (`fit_batch` on
+    two cores, a thread per device) hold both threads of a two-core pool and wait
+    for each other for ever (seen: B4 on two cores, ``jax::ParallelBatchMap`` in
+    ``lapack_dgeqrf_ffi`` on both pool threads)."""
+    wrapped = jax.custom_batching.custom_vmap(function)
+
+    @wrapped.def_vmap
+    def _each(axis_size, in_batched, *args):
+        args = [a if batched else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, batched in zip(args, in_batched)]
+        out = jax.lax.map(lambda member: wrapped(*member), tuple(args))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return wrapped
 
 
-@_svd.def_vmap
-def _svd_of_each(axis_size, in_batched, matrix):
-    if not in_batched[0]:
-        matrix = jnp.broadcast_to(matrix, (axis_size,) + matrix.shape)
-    return jax.lax.map(_svd, matrix), (True, True, True)
+_svd = per_member(lambda matrix: tuple(jnp.linalg.svd(matrix, full_matrices=False)))
+
+
+class _Structure(eqx.Module):
+    """The unknowns' structure, carried static through a solver state."""
+
+    value: object = eqx.field(static=True)
 
 
 class MinimumNorm(lx.AbstractLinearSolver):
-    """The minimum-norm least-squares solution by SVD (as `lx.SVD`, same cutoff),
-    for flat vectors; under `vmap` one LAPACK call per member (`lax.map`): jaxlib's
-    batched SVD blocks XLA's CPU pool threads while it waits, and two devices
-    running it at once (`fit_batch` on two cores) deadlocked."""
+    """The minimum-norm least-squares solution by SVD (as `lx.SVD`, with its cutoff),
+    one SVD per member under `vmap` (`per_member`): the linear solver of every
+    optimistix solver here. It leaves an unknown with a zero Jacobian column (an
+    inert padding unknown) where it is."""
 
     def init(self, operator, options):
-        return _svd(operator.as_matrix())
+        return _svd(operator.as_matrix()), _Structure(operator.in_structure())
 
     def compute(self, state, vector, options):
-        u, s, vt = state
+        (u, s, vt), structure = state
+        flat = jnp.concatenate([jnp.ravel(leaf) for leaf in jax.tree.leaves(vector)])
         mask = s > jnp.finfo(s.dtype).eps * max(u.shape[0], vt.shape[1]) * s[0]
         inverse = jnp.where(mask, 1.0 / jnp.where(mask, s, 1.0), 0.0)
-        return vt.T @ (inverse * (u.T @ vector)), lx.RESULTS.successful, {"rank": jnp.sum(mask)}
+        solution = vt.T @ (inverse * (u.T @ flat))
+        leaves, treedef = jax.tree.flatten(structure.value)
+        parts = jnp.split(solution, np.cumsum([leaf.size for leaf in leaves])[:-1])
+        value = jax.tree.unflatten(treedef, [p.reshape(leaf.shape) for p, leaf in zip(parts, leaves)])
+        return value, lx.RESULTS.successful, {"rank": jnp.sum(mask)}
 
     def transpose(self, state, options):
-        u, s, vt = state
-        return (vt.T, s, u.T), {}
+        raise NotImplementedError("MinimumNorm is not differentiated")
 
     def conj(self, state, options):
         return state, {}
@@ -172,7 +195,7 @@ def solver(name: str) -> optx.AbstractLeastSquaresSolver:
 
 def _solver(name):
     if name == "levenberg-marquardt":
-        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL), TRUST_REGION)
+        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=MinimumNorm()), TRUST_REGION)
     elif name == "damped-gauss-newton":
         chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL)
     elif name == "gauss-newton":

@@ -158,16 +158,6 @@ def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARR
     return {s: float(v) if v.ndim == 0 else v for s, v in zip(model.states, y)}
 
 
-
-
-
-
-
-
-
-
-
-
 def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
     """Damped oscillations fitted by search, common to all flights and per flight.
 
@@ -217,23 +207,10 @@ def _amplitude(x, y, omega, sigma):
 
 
 def _sinusoid_error(x, y, omegas, sigmas):
-    """Squared error and amplitudes of the best (a, b) at every (omega, sigma).
-
-    The normal equations' sums over stations separate into the oscillation (W, n)
-    and the envelope (D, n) factors, so each is one matrix product, not a (W, D, n)
-    array: e.g. sum_n (e cos)^2 = cos^2 @ (e^2)^T.
-    """
-    envelope = np.exp(-np.outer(sigmas, x))  # (D, n)
-    phase = np.outer(omegas, x)  # (W, n)
-    cos, sin = np.cos(phase), np.sin(phase)
-    squared = (envelope**2).T  # (n, D)
-    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared
-    cy, sy = (cos * y) @ envelope.T, (sin * y) @ envelope.T
-    det = cc * ss - cs**2
-    det = np.where(np.abs(det) > 1e-300, det, np.inf)
-    a, b = (ss * cy - cs * sy) / det, (cc * sy - cs * cy) / det
-    error = (y**2).sum() - a * cy - b * sy
-    return error, a, b
+    """Squared error and amplitudes of the best (a, b) at every (omega, sigma) of a
+    grid ``(W,) x (D,)``, each ``(W, D)`` (`_sinusoid_rows` of one row)."""
+    error, a, b = _sinusoid_rows(np.asarray(x, float), np.asarray(y, float)[None], omegas[None], sigmas[None])
+    return error[0], a[0], b[0]
 
 
 def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
@@ -275,8 +252,13 @@ def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
 
 
 def _sinusoid_rows(x, rows, omegas, sigmas):
-    """`_sinusoid_error` for rows ``(B, n)``, each on its own grid ``(B, W)``, ``(B,
-    D)``: squared error and amplitudes, each ``(B, W, D)`` (batched matrix products)."""
+    """Squared error and amplitudes of the best (a, b) of rows ``(B, n)``, each on its
+    own grid ``(B, W)``, ``(B, D)``: each ``(B, W, D)``.
+
+    The normal equations' sums over stations separate into the oscillation (W, n)
+    and the envelope (D, n) factors, so each is one (batched) matrix product, not a
+    (W, D, n) array: e.g. sum_n (e cos)^2 = cos^2 @ (e^2)^T.
+    """
     envelope = np.exp(-sigmas[..., None] * x)  # (B, D, n)
     phase = omegas[..., None] * x  # (B, W, n)
     cos, sin = np.cos(phase), np.sin(phase)
@@ -306,9 +288,3 @@ def mode_amplitudes(x, signal, exponents):
     basis = np.exp(np.outer(x, exponents))
     amplitudes, *_ = np.linalg.lstsq(basis, signal, rcond=None)
     return amplitudes
-
-
-
-
-
-
