@@ -9,12 +9,12 @@ import importlib.resources
 import json
 import math
 
+import numpy as np
 import pytest
 
 import freeflight as ff
 from freeflight._diagnose.findings import Finding
 from freeflight.data import bundled
-from problems import gemini_flights
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -72,13 +72,14 @@ def test_diagnosis_output_validates(flights):
     validate(json.loads(json.dumps(failed.to_dict(), allow_nan=False)), "diagnosis", "finding")
 
 
-@pytest.mark.parametrize("options", [{}, {"max_iterations": 1, "rescue": False}], ids=["converged", "stopped"])
-def test_batch_output_validates(options):
-    batch = ff.fit_batch("pitch-cubic", gemini_flights(seed=1, stations=16), **options)
+def test_batch_output_validates(flights):
+    """One batch with converged flights and one that fails (absurd values: its
+    numbers null)."""
+    absurd = ff.Flight("absurd", flights[0].x, {"alpha": np.full(flights[0].n_stations, 1e300)})
+    batch = ff.fit_batch("pitch-cubic", list(flights) + [absurd])
     document = json.loads(batch.to_json())
     validate(document, "batch")
     assert set(document) == set(schema("batch")["required"])
     assert set(document["flights"][0]) == set(schema("batch")["properties"]["flights"]["items"]["required"])
-    if options:
-        assert not any(f["converged"] for f in document["flights"])
-        assert all(v is None for f in document["flights"] for v in f["values"].values())
+    assert [f["converged"] for f in document["flights"]] == [True] * len(flights) + [False]
+    assert all(v is None for v in document["flights"][-1]["values"].values())
