@@ -5,6 +5,13 @@ inside the vector field, so it is smooth (C2) in x, which adaptive step control
 needs, and cheap. End conditions are clamped, with end slopes from the quadratic
 through the three end points (fourth-order accurate inside, third at the ends);
 two points give a straight line.
+
+Kept rather than diffrax's `CubicInterpolation`: its `backward_hermite_coefficients`
+give a C1 Hermite cubic with backward-difference slopes (first-order accurate, a jump
+in the second derivative at every knot, which the step controller sees), where this
+spline is C2 with fourth-order slopes; interpax would add a dependency for the same
+~60 lines. (Issue #20; linear and zero-order-hold inputs belong with the known-input
+work of issue #15.)
 """
 
 from __future__ import annotations
