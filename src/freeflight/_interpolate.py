@@ -9,8 +9,8 @@ two points give a straight line.
 Kept rather than diffrax's `CubicInterpolation`: its `backward_hermite_coefficients`
 give a C1 Hermite cubic with backward-difference slopes (first-order accurate, a jump
 in the second derivative at every knot, which the step controller sees), where this
-spline is C2 with fourth-order slopes; interpax would add a dependency for the same
-~60 lines. (Issue #20; linear and zero-order-hold inputs belong with the known-input
+spline is C2 with fourth-order slopes; interpax would add a dependency for these
+few dozen lines. (Issue #20; linear and zero-order-hold inputs belong with the known-input
 work of issue #15.)
 """
 
