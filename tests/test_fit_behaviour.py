@@ -222,3 +222,18 @@ def test_fit_takes_a_dataframe_in_the_long_layout():
     from_frame = ff.fit("pitch-cubic", frame)
     assert from_frame.flights.names == flights.names
     assert from_frame.values == pytest.approx(ff.fit("pitch-cubic", flights).values, rel=1e-12)
+
+
+def test_an_optimistix_solver_instance_is_used_as_given():
+    """`solver=` also takes an optimistix solver (e.g. tighter tolerances for a
+    reference minimum, as B1 and B2 do): it runs alone, and lands where the default
+    fit does, to the integration's resolution (0.004 standard errors here)."""
+    import optimistix as optx
+
+    flights = decay_flights()
+    default = ff.fit(DECAY, flights, guess={"k": 1e-3})
+    tight = ff.fit(DECAY, flights, guess={"k": 1e-3}, solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
+    assert tight.converged and tight.solver == "LevenbergMarquardt"
+    assert all(abs(tight.values[k] - default.values[k]) <= 0.01 * default.parameters[k].stderr for k in default.values)
+    with pytest.raises(ff.ParameterError, match="unknown solver"):
+        ff.fit(DECAY, flights, solver="newton")

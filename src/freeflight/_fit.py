@@ -22,6 +22,7 @@ import warnings
 from collections.abc import Callable, Iterable, Mapping
 
 import numpy as np
+import optimistix as optx
 
 from . import _corrections
 from . import _policy as policy
@@ -38,7 +39,7 @@ def fit(
     per_flight: Iterable[str] = (),
     free: Iterable[str] = (),
     guess: Mapping[str, float] | None = None,
-    solver: str = "auto",
+    solver: str | optx.AbstractLeastSquaresSolver = "auto",
     integrator=None,
     max_iterations: int = policy.MAX_ITERATIONS,
     on_iteration: Callable[[IterationRecord], None] | None = None,
@@ -58,7 +59,9 @@ def fit(
     - `guess`: starting values by name; a user guess overrides the model's
       data-based starting values (but see `restart`).
     - `solver`: ``"auto"``, ``"levenberg-marquardt"``, ``"damped-gauss-newton"`` or
-      ``"gauss-newton"`` (`freeflight._policy`).
+      ``"gauss-newton"`` (`freeflight._policy`), or an optimistix least-squares
+      solver instance (e.g. ``optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)`` for
+      a reference minimum), used as given.
     - `integrator`: solver and tolerances of the integration (`Integrator`).
     - `max_iterations`: budget of solver steps (accepted and rejected).
     - `on_iteration`: called on the host with an `IterationRecord` after each
@@ -117,9 +120,10 @@ def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResu
     return dataclasses.replace(again, message=f"{note}; {again.message}", warnings=(note, *again.warnings))
 
 
-def corrections(problem: Problem, solver: str, max_iterations: int, *, slots: int = 1,
+def corrections(problem: Problem, solver, max_iterations: int, *, slots: int = 1,
                 record: bool = True) -> _corrections.Corrections:
-    """The compiled corrections a fit of `problem` runs with `solver` (a name)."""
+    """The compiled corrections a fit of `problem` runs with `solver` (a name or an
+    optimistix solver)."""
     return _corrections.Corrections(problem.evaluation, solver, slots=slots, window=slots,
                                     max_steps=max_iterations, record=record)
 
@@ -128,7 +132,7 @@ def solve(
     problem: Problem,
     start: np.ndarray,
     *,
-    solver: str = "auto",
+    solver: str | optx.AbstractLeastSquaresSolver = "auto",
     max_iterations: int = policy.MAX_ITERATIONS,
     on_iteration: Callable[[IterationRecord], None] | None = None,
 ) -> FitResult:
@@ -143,7 +147,8 @@ def solve(
     converged fit of least sum of squares among its candidates), else the last
     solver's best.
     """
-    if not isinstance(solver, str) or solver not in policy.SOLVERS:
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver) and (not isinstance(solver, str)
+                                                                   or solver not in policy.SOLVERS):
         raise ParameterError(f"unknown solver {solver!r}; use one of {', '.join(policy.SOLVERS)}")
     if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
         raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
@@ -152,6 +157,7 @@ def solve(
     attempts = policy.attempts(solver)
     notes, best = [], None
     for attempt in attempts:
+        name = attempt if isinstance(attempt, str) else type(attempt).__name__
         program = corrections(problem, attempt, int(max_iterations))
         ranked = _corrections.run(program, [0], lambda ids: _corrections.stack([members[0]]))[0]
         if _corrections.STATUS[int(ranked.status)] == "start-failed":
@@ -167,10 +173,10 @@ def solve(
         chosen = min(outcomes, key=lambda o: (int(o.status) != _corrections.CONVERGED,
                                              float(np.sum(np.asarray(o.residuals) ** 2))))
         if chosen is not ranked:
-            notes.append(f"{attempt} did not converge from the start closest to the data; converged from "
+            notes.append(f"{name} did not converge from the start closest to the data; converged from "
                          "another start candidate" if int(chosen.status) == _corrections.CONVERGED else
-                         f"{attempt} did not converge from any start candidate")
-        result = make_result(problem, chosen, solver=attempt, notes=notes)
+                         f"{name} did not converge from any start candidate")
+        result = make_result(problem, chosen, solver=name, notes=notes)
         best = result if best is None or (not best.converged and result.ssr < best.ssr) else best
         if result.converged or attempt == attempts[-1]:
             best = result if result.converged else best
@@ -178,5 +184,5 @@ def solve(
                 for record in best.log:
                     on_iteration(record)
             return best
-        notes.append(f"{attempt} did not converge ({result.status}); restarted with {attempts[-1]}")
+        notes.append(f"{name} did not converge ({result.status}); restarted with {attempts[-1]}")
     raise AssertionError("unreachable")

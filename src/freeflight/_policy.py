@@ -202,11 +202,20 @@ def _solver(name):
         chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=MinimumNorm())
     else:
         raise ValueError(f"unknown solver {name!r}; use one of {', '.join(SOLVERS)}")
-    return jax.tree.map(lambda leaf: float(leaf) if eqx.is_array(leaf) and leaf.ndim == 0 else leaf, chosen)
+    return concrete(chosen)
 
 
-def attempts(name: str) -> tuple[str, ...]:
-    """The solvers a fit with ``solver=name`` tries, in order."""
+def concrete(chosen: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeastSquaresSolver:
+    """`chosen` with its scalar array fields as floats (see `solver`), hashable."""
+    with jax.ensure_compile_time_eval():
+        return jax.tree.map(lambda leaf: float(leaf) if eqx.is_array(leaf) and leaf.ndim == 0 else leaf, chosen)
+
+
+def attempts(name) -> tuple:
+    """The solvers a fit with ``solver=name`` tries, in order (an optimistix solver
+    instance: itself)."""
+    if isinstance(name, optx.AbstractLeastSquaresSolver):
+        return (concrete(name),)
     return AUTO if name == "auto" else (name,)
 
 
