@@ -106,7 +106,10 @@ def per_member(function: Callable) -> Callable:
     @wrapped.def_vmap
     def _each(axis_size, in_batched, *args):
         args = [a if batched else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, batched in zip(args, in_batched)]
-        out = jax.lax.map(lambda member: wrapped(*member), tuple(args))
+        if axis_size == 1:  # a single fit: no loop
+            out = jax.tree.map(lambda a: a[None], wrapped(*(a[0] for a in args)))
+        else:
+            out = jax.lax.map(lambda member: wrapped(*member), tuple(args))
         return out, jax.tree.map(lambda _: True, out)
 
     return wrapped
