@@ -45,7 +45,7 @@ def use_cpu_cores(count: int | None = None) -> int:
     XLA runs a compiled call on one core; `fit_batch` splits the flights over
     ``jax.devices()`` and runs one queue per device, each from its own thread, so
     with every core a device it uses every core (measured on the 2-core benchmark
-    machine: 1.4-1.5x the fits per second of one device; B3 in
+    machine: 1.45-1.65x the fits per second of one device; B3 in
     benchmarks/README.md). It is JAX's ``jax_num_cpu_devices`` setting (the same as
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N``):
     it must be made before JAX's first computation in the process, so call it
