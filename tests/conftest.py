@@ -6,6 +6,12 @@ workers, the `freeflight` command run by the CLI tests, the notebook kernels. Th
 run's first process to compile a program stores it in one folder
 (``$FREEFLIGHT_CACHE``, made here for the run, removed at its end); the others load
 it. The same as a user's `ff.enable_compilation_cache()` (on in the command).
+
+That call also makes equinox's runtime checks yield NaN instead of raising
+(``EQX_ON_ERROR=nan``: JAX never caches a program with host callbacks), so the suite
+runs freeflight as the command does. Python's default (checks raise) is still run by
+the subprocesses that do not enable the cache (the two-device test), and the whole
+suite passed in that mode before this file existed (2026-12-16, 836 tests).
 """
 
 from __future__ import annotations

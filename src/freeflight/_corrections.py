@@ -141,21 +141,14 @@ def _where(condition, new, old):
     return jax.tree.map(lambda a, b: jnp.where(condition, a, b), new, old)
 
 
-def _structures(corrections: Corrections, member: Member):
-    m = member.data.mask.size
-    p = member.candidates.shape[-1]
-    dtype = member.candidates.dtype
-    f_struct = jax.ShapeDtypeStruct((m,), dtype)
-    return p, m, f_struct, (f_struct, jax.ShapeDtypeStruct((m, p), dtype))
-
-
 def _fresh(corrections: Corrections, member: Member):
     """optimistix's initial state (dynamic part, static part) for one member at u = 0."""
     objective = Objective(corrections.evaluation)
-    p, _, f_struct, aux_struct = _structures(corrections, member)
-    frame = Frame(jnp.zeros(p, member.candidates.dtype), jnp.ones(p, member.candidates.dtype), member)
-    state = corrections.optimistix.init(objective, jnp.zeros(p, member.candidates.dtype), frame, {}, f_struct,
-                                        aux_struct, frozenset())
+    m, (p,), dtype = member.data.mask.size, member.candidates.shape[-1:], member.candidates.dtype
+    f_struct = jax.ShapeDtypeStruct((m,), dtype)
+    aux_struct = (f_struct, jax.ShapeDtypeStruct((m, p), dtype))
+    frame = Frame(jnp.zeros(p, dtype), jnp.ones(p, dtype), member)
+    state = corrections.optimistix.init(objective, jnp.zeros(p, dtype), frame, {}, f_struct, aux_struct, frozenset())
     return eqx.partition(state, eqx.is_array)
 
 
@@ -325,7 +318,8 @@ def _run_window(corrections: Corrections, slots: Slot, window: Member, idents, n
     # integration-noise level under load (alternating inputs; cause not found), the
     # vmapped one none.
     step = jax.vmap(functools.partial(_advance, corrections, static_state, dynamic_fresh))
-    width = jax.eval_shape(lambda s: _pack(step(s)[1]), slots).shape[1]
+    like = _record_structure(corrections, window)  # the layout `_pack` writes and `_unpack` reads
+    width = sum(int(np.prod(leaf.shape[1:], dtype=int)) for leaf in jax.tree.leaves(like))
     outcome = jnp.concatenate([jnp.full((w + b, 1), -1.0), jnp.zeros((w + b, width - 1))], axis=1)  # ident -1
 
     def load(carry):
