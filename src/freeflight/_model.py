@@ -27,9 +27,16 @@ catalog model.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import os
+import traceback
 import types
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
 
 from ._errors import ModelError
 
@@ -138,6 +145,15 @@ class Model:
     - `description`: one paragraph for ``freeflight models`` and the docs.
     - `unbounded`: states that may legitimately grow without bound (e.g. a roll
       angle integrated from a roll rate); the integrator's blow-up check ignores them.
+
+    The functions are traced once when the model is built (`jax.eval_shape` on
+    scalar placeholders: no compilation, a few milliseconds): `vector_field`, `observe` and `density_variant` (whose ``coef`` also
+    holds ``rho_gradient``) must read only the model's states, coefficients and
+    inputs, return a dict of real scalars keyed by exactly the states (channels for
+    `observe`), and use jax.numpy rather than ``float()``, ``if`` or ``np.*`` on the
+    traced values (``jnp.where`` and ``jax.lax`` branch fine). A mistake raises a
+    one-line `ModelError` naming the model, the function and the offending name,
+    here rather than deep inside a fit.
     """
 
     name: str
@@ -173,6 +189,7 @@ class Model:
         set_("roles", _frozen(self.roles))
         set_("units", _frozen(self.units))
         self._validate()
+        check_functions(self)
 
     def _validate(self):
         where = f"model {self.name!r}"
@@ -249,14 +266,180 @@ class Model:
         )
 
 
-def check_vector_field_output(model: Model, derivatives: Mapping) -> None:
-    """Raise `ModelError` unless a vector field returned exactly the model's states."""
-    if not isinstance(derivatives, Mapping):
-        raise ModelError(f"model {model.name!r}: vector field must return a dict of derivatives, got {type(derivatives).__name__}")
-    missing = [s for s in model.states if s not in derivatives]
-    extra = [k for k in derivatives if k not in model.states]
-    if missing or extra:
-        raise ModelError(
-            f"model {model.name!r}: vector field returned {sorted(derivatives)}, expected {list(model.states)}"
-        )
+def check_vector_field_output(model: Model, derivatives: Mapping, *, function: str = "vector field") -> None:
+    """Raise `ModelError` unless a vector field returned exactly the model's states
+    (`function` names it in the message: ``"vector field"``, ``"density variant"``)."""
+    _check_keys(model, function, derivatives, model.states, "state")
 
+
+def _check_keys(model: Model, function: str, returned, expected: tuple[str, ...], kind: str) -> None:
+    where = f"model {model.name!r}: {function}"
+    if not isinstance(returned, Mapping):
+        raise ModelError(f"{where} must return a dict {{{kind}: value}}, got {type(returned).__name__}")
+    missing = [k for k in expected if k not in returned]
+    extra = [k for k in returned if k not in expected]
+    if missing or extra:
+        detail = "; ".join(part for part in (
+            f"missing: {', '.join(map(repr, missing))}" if missing else "",
+            f"not a {kind}: {', '.join(map(repr, extra))}" if extra else "") if part)
+        raise ModelError(f"{where} returned keys {sorted(map(str, returned))}, expected the {kind}s "
+                         f"{list(expected)} ({detail})")
+
+
+def _check_values(model: Model, function: str, returned: Mapping, expected: tuple[str, ...], kind: str) -> None:
+    where = f"model {model.name!r}: {function}"
+    for name in expected:
+        value = returned[name]
+        try:
+            array = jnp.asarray(value)
+        except (TypeError, ValueError):
+            shown = repr(value)
+            shown = shown if len(shown) <= 40 else shown[:37] + "..."
+            raise ModelError(f"{where} returns {type(value).__name__} {shown} for {kind} {name!r}, "
+                             "not a number") from None
+        if array.shape != ():
+            raise ModelError(f"{where} returns shape {tuple(array.shape)} for {kind} {name!r}, expected a scalar "
+                             "(shape ())")
+        if not (jnp.issubdtype(array.dtype, jnp.floating) or jnp.issubdtype(array.dtype, jnp.integer)
+                or array.dtype == jnp.bool_):
+            raise ModelError(f"{where} returns dtype {array.dtype} for {kind} {name!r}, expected a real number")
+
+
+class _UnknownName(KeyError):
+    """A traced function read a name that its dict (``state``, ``coef``, ``inputs``) lacks."""
+
+    def __init__(self, role: str, key):
+        super().__init__(key)
+        self.role, self.key = role, key
+
+
+class _Names(dict):
+    """The dict a traced function reads: a missing key raises `_UnknownName`, saying
+    which dict was read (a ``KeyError``, so ``try: coef["M"] except KeyError`` still works)."""
+
+    def __init__(self, role: str, values):
+        super().__init__(values)
+        self._role = role
+
+    def __missing__(self, key):
+        raise _UnknownName(self._role, key)
+
+
+_TRACED_MISUSE = (
+    jax.errors.ConcretizationTypeError,  # float(), bool(), if, math.* (TracerBoolConversionError is one)
+    jax.errors.TracerArrayConversionError,  # np.* on a traced value
+    jax.errors.TracerIntegerConversionError,  # int(), range(), indexing a list
+)
+
+_THIS_FILE = os.path.abspath(__file__)
+_LIBRARIES = tuple(os.path.dirname(os.path.abspath(m.__file__)) + os.sep for m in (jax, np))
+
+
+def _location(error: BaseException) -> str:
+    """``file.py:12``: the innermost frame of the traceback outside JAX, NumPy and
+    this module (the user's line); empty when there is none."""
+    for frame in reversed(traceback.extract_tb(error.__traceback__)):
+        path = os.path.abspath(frame.filename)
+        if not (path.startswith(_LIBRARIES) or path == _THIS_FILE):
+            return f"{os.path.basename(path)}:{frame.lineno}"
+    return ""
+
+
+def _at(error: BaseException) -> str:
+    """`` (at file.py:12)``, or empty."""
+    location = _location(error)
+    return f" (at {location})" if location else ""
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    line = next((part.strip() for part in str(text).splitlines() if part.strip()), "")
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def _names_of(model: Model, role: str, coefficients: tuple[str, ...]) -> tuple[str, tuple[str, ...]]:
+    """``(what a name of that dict is, the valid names)`` for the message."""
+    if role == "state":
+        return "a state", model.states
+    if role == "coef":
+        return "a coefficient", coefficients
+    return "a known input", model.inputs
+
+
+def _describe_names(model: Model, role: str, names: tuple[str, ...]) -> str:
+    label = {"state": "states", "coef": "coefficients", "inputs": "inputs"}[role]
+    if role == "inputs":
+        shown = [f"{n} (constant)" for n in model.constants] + [f"{n} (profile)" for n in model.profiles]
+        return f"{label}: {', '.join(shown)}" if shown else f"{label}: none (declare constants= or profiles=)"
+    return f"{label}: {', '.join(names)}"
+
+
+def _unknown_name_message(model: Model, function: str, error: _UnknownName, coefficients: tuple[str, ...]) -> str:
+    role, key = error.role, error.key
+    what, names = _names_of(model, role, coefficients)
+    message = f"model {model.name!r}: {function} reads {role}[{key!r}], which is not {what}"
+    if isinstance(key, str):
+        elsewhere = [label for label, group in (("a state", model.states), ("a coefficient", coefficients),
+                                                ("a known input", model.inputs)) if key in group and label != what]
+        close = difflib.get_close_matches(key, names, n=1)
+        if elsewhere:
+            message += f" (it is {elsewhere[0]})"
+        elif close:
+            message += f" (did you mean {close[0]!r}?)"
+    return f"{message}; {_describe_names(model, role, names)}"
+
+
+def _trace(model: Model, function: str, fn: Callable, coefficients: tuple[str, ...], expected: tuple[str, ...],
+           kind: str) -> None:
+    """Trace ``fn(x, state, coef, inputs)`` once on scalar placeholders; raise a
+    one-line `ModelError` for whatever goes wrong."""
+    states, inputs = model.states, model.inputs
+    # float64 where x64 is on (the package turns it on), float32 otherwise: no warning either way.
+    scalar = jax.ShapeDtypeStruct((), jax.dtypes.canonicalize_dtype(jnp.float64))
+    leaves = (scalar,) * (len(states) + len(coefficients) + len(inputs))
+
+    def traced(x, values):
+        values = iter(values)
+        state = _Names("state", {n: next(values) for n in states})
+        coef = _Names("coef", {n: next(values) for n in coefficients})
+        known = _Names("inputs", {n: next(values) for n in inputs})
+        returned = fn(x, state, coef, known)
+        _check_keys(model, function, returned, expected, kind)
+        _check_values(model, function, returned, expected, kind)
+
+    where = f"model {model.name!r}: {function}"
+    try:
+        jax.eval_shape(traced, scalar, leaves)
+    except ModelError as error:
+        raise ModelError(str(error)) from None
+    except _UnknownName as error:
+        raise ModelError(_unknown_name_message(model, function, error, coefficients) + _at(error)) from None
+    except _TRACED_MISUSE as error:
+        location = _location(error)
+        raise ModelError(
+            f"{where} uses a Python/NumPy operation on a traced value (float(), if, np.*); write it with "
+            f"jax.numpy (jnp.where for branches) [{type(error).__name__}{' at ' + location if location else ''}]"
+        ) from None
+    except KeyError as error:  # a plain dict the function built, e.g. {**coef, ...}
+        key = error.args[0] if error.args else None
+        raise ModelError(
+            f"{where} raised KeyError {key!r}{_at(error)}; states: {', '.join(states)}; "
+            f"coefficients: {', '.join(coefficients)}; inputs: {', '.join(inputs) or 'none'}") from None
+    except Exception as error:  # noqa: BLE001 - any other mistake, on one line
+        raise ModelError(f"{where} raised {type(error).__name__}: {_one_line(error)}{_at(error)}") from None
+
+
+def check_functions(model: Model) -> None:
+    """Trace `model`'s vector field, observe and density variant once on scalar
+    placeholders (`jax.eval_shape`: no compilation); raise a one-line `ModelError`
+    naming the model, the function and what is wrong."""
+    for field in ("vector_field", "observe", "density_variant"):
+        fn = getattr(model, field)
+        if not callable(fn) and not (fn is None and field != "vector_field"):
+            raise ModelError(f"model {model.name!r}: {field} must be a function f(x, state, coef, inputs), "
+                             f"got {type(fn).__name__}")
+    _trace(model, "vector field", model.vector_field, model.coefficients, model.states, "state")
+    if model.observe is not None:
+        _trace(model, "observe", model.observe, model.coefficients, model.channel_names, "channel")
+    if model.density_variant is not None:
+        coefficients = model.coefficients + ((DENSITY_GRADIENT,) if DENSITY_GRADIENT not in model.coefficients else ())
+        _trace(model, "density variant", model.density_variant, coefficients, model.states, "state")
