@@ -20,8 +20,9 @@ import freeflight as ff
 from freeflight.cli import ProgressBar, load_model, main
 from freeflight.data import bundled
 
-FIT_KEYS = {"model", "converged", "status", "message", "solver", "iterations", "sd", "sd_per_flight",
-            "sd_per_channel", "history", "n_observations", "parameters", "correlation", "warnings"}
+FIT_KEYS = {"model", "converged", "status", "message", "solver", "start", "iterations", "sd", "sd_per_flight",
+            "sd_per_channel", "history", "n_observations", "parameters", "correlation", "warnings",
+            "non_finite"}
 PARAMETER_KEYS = {"value", "stderr", "fixed", "determined"}
 
 

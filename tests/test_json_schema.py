@@ -42,7 +42,8 @@ def flights():
 def test_schemas_are_valid_and_accept_later_keys(name):
     root = schema(name)
     jsonschema.Draft202012Validator.check_schema(root)
-    assert root["additionalProperties"] is True and root["required"] == list(root["properties"])
+    assert root["additionalProperties"] is True and root["required"] == [
+        k for k in root["properties"] if k != "non_finite"]  # non_finite: top level of a written document only
 
 
 def test_the_diagnosis_schema_holds_the_fit_schema():
@@ -54,7 +55,7 @@ def test_fit_output_validates(flights):
     result = ff.fit("pitch-cubic", flights, fix={"C4": 0.0})
     document = json.loads(result.to_json())
     validate(document, "fit")
-    assert set(document) == set(schema("fit")["required"])  # every key today is required
+    assert set(document) == set(schema("fit")["required"]) | {"non_finite"}  # every key today is required
     with pytest.raises(jsonschema.ValidationError):
         validate({k: v for k, v in document.items() if k != "history"}, "fit")
 
@@ -63,7 +64,7 @@ def test_diagnosis_output_validates(flights):
     diagnosis = ff.diagnose("pitch-cubic", flights, extensions=["flight-specific"])
     document = json.loads(diagnosis.to_json())
     validate(document, "diagnosis")
-    assert set(document) == set(schema("diagnosis")["required"])
+    assert set(document) == set(schema("diagnosis")["required"]) | {"non_finite"}
     assert document["candidates"] and document["checks"]
     tried = document["candidates"][0][0]
     assert set(tried) == set(schema("diagnosis")["$defs"]["finding"]["required"])
@@ -79,7 +80,7 @@ def test_batch_output_validates(flights):
     batch = ff.fit_batch("pitch-cubic", list(flights) + [absurd])
     document = json.loads(batch.to_json())
     validate(document, "batch")
-    assert set(document) == set(schema("batch")["required"])
+    assert set(document) == set(schema("batch")["required"]) | {"non_finite"}
     assert set(document["flights"][0]) == set(schema("batch")["properties"]["flights"]["items"]["required"])
     assert [f["converged"] for f in document["flights"]] == [True] * len(flights) + [False]
     assert all(v is None for v in document["flights"][-1]["values"].values())

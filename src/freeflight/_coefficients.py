@@ -80,6 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import DataError, ParameterError
+from ._text import cell
 
 CONVENTIONS = {"qd/V": 1.0, "qd/2V": 2.0}
 _DEG2 = (180.0 / math.pi) ** 2
@@ -225,7 +226,7 @@ class CoefficientTable:
         for r in self.rows:
             stderr = "" if r.stderr is None else f"{r.stderr:.3g}"
             rel = "" if r.relative_error is None else f"{100 * r.relative_error:.3g}%"
-            lines.append(f"| {r.name} | {r.flight or 'all'} | {r.value:.6g} | {stderr} | {rel} | {r.unit} "
+            lines.append(f"| {r.name} | {cell(r.flight or 'all')} | {r.value:.6g} | {stderr} | {rel} | {r.unit} "
                          f"| {r.description} |")
         return "\n".join(lines)
 

@@ -56,8 +56,11 @@ def fit(
     - `per_flight`: coefficients each flight has its own value of (``"C3"``), or
       that one flight has its own of (``"C3[run582]"``); others are shared.
     - `free`: coefficients the model holds (``Model.held``) to fit instead.
-    - `guess`: starting values by name; a user guess overrides the model's
-      data-based starting values (but see `restart`).
+    - `guess`: starting values by name. A guess is a candidate, not a command: the
+      fit from it (the data-based start filling in what it does not name) and the fit
+      from the data-based start alone are both made, and the better one is returned
+      (converged before not, then the smaller sum of squares); ``result.start`` says
+      which (``"guess"`` or ``"data"``), and a `StartWarning` says when the guess lost.
     - `solver`: ``"auto"``, ``"levenberg-marquardt"``, ``"damped-gauss-newton"`` or
       ``"gauss-newton"`` (`freeflight._policy`), or an optimistix least-squares
       solver instance (e.g. ``optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)`` for
@@ -66,58 +69,87 @@ def fit(
     - `max_iterations`: budget of solver steps (accepted and rejected).
     - `on_iteration`: called on the host with an `IterationRecord` after each
       accepted correction (the CLI prints the paper-style log with it).
-    - `restart`: when a `guess` was given and the fit from it fails (the guess does
-      not integrate, or the corrections do not converge), fit again from the
-      data-based start, keep that fit if it is better, and say so (a `StartWarning`,
-      and in ``message`` and ``warnings``). False: the guess is the only start.
+    - `restart`: False makes the guess the only start (no fit from the data-based
+      start beside it).
 
     **Returns:** a `FitResult`. A fit that does not converge returns its best iterate
     with ``converged=False`` and the reason in ``status``/``message``.
 
     Raises `DataError`/`ParameterError` for unusable input and `FitError` when the
-    starting values cannot be integrated (with `restart`: neither the guess nor the
+    starting values cannot be integrated (with a guess: neither the guess nor the
     data-based start).
     """
     from . import models
 
     problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
                             integrator=integrator)
-    options = dict(solver=solver, max_iterations=max_iterations, on_iteration=on_iteration)
-    start = problem.start_candidates(guess)
-    if not guess or not restart:
-        return solve(problem, start, **options)
-    return _with_restart(problem, start, options)
+    check_options(solver, max_iterations)
+    options = dict(solver=solver, max_iterations=max_iterations)
+    guessed = problem.start_candidates(guess)
+    data = problem.start_candidates(None) if guess and restart else guessed
+    if guessed.shape == data.shape and np.array_equal(guessed, data):
+        result = dataclasses.replace(solve(problem, data, **options), start="guess" if guess else "data")
+    else:
+        result = _better_start(problem, guessed, data, options)
+    if on_iteration is not None:
+        for record in result.log:
+            on_iteration(record)
+    return result
 
 
-def _with_restart(problem: Problem, start: np.ndarray, options: dict) -> FitResult:
-    """The fit from the guess `start` (candidates ``(K, p)``); if it fails, the better
-    of it and the fit from the data-based start (the paper's Appendix: starting
-    values from the data are what make the corrections converge from a poor guess)."""
-    try:
-        first, why = solve(problem, start, **options), None
-    except FitError:  # every candidate failed, the first among them
-        first, why = None, f"it does not integrate for {', '.join(problem.failed_flights(start[0])) or '?'}"
-    if first is not None:
-        if first.converged:
-            return first
-        why = f"it did not converge: {first.status}"
-    data_start = problem.start_candidates(None)
-    if data_start.shape == start.shape and np.allclose(data_start, start, rtol=1e-12, atol=0):
-        if first is None:
-            raise FitError(f"the starting values do not integrate ({why}); give better guesses (guess={{...}})")
-        return first
-    try:
-        again = solve(problem, data_start, **options)
-    except FitError:
-        if first is None:
-            raise FitError(f"neither the guess nor the data-based start integrates ({why}); "
-                           "give better guesses (guess={...})") from None
-        return first
-    if first is not None and not again.converged and again.ssr >= first.ssr:
-        return first
-    note = f"the fit from the given guess failed ({why}); fitted again from the data-based start"
+def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, options: dict) -> FitResult:
+    """The better of the fits from the user's guess and from the data-based start
+    (`_better`; a tie keeps the guess): a converged fit from a
+    poor guess may sit in a worse minimum (the paper's Appendix: starting values from
+    the data are what make the corrections converge)."""
+    fits, failures, caught = {}, {}, {}
+    for start, candidates in (("guess", guessed), ("data", data)):
+        with warnings.catch_warnings(record=True) as caught[start]:  # only the kept fit's are shown
+            warnings.simplefilter("always")
+            try:
+                fits[start] = dataclasses.replace(solve(problem, candidates, **options), start=start)
+            except FitError as error:
+                failures[start] = str(error)
+    if not fits:
+        raise FitError(f"neither the guess nor the data-based start integrates ({failures['guess']}); "
+                       "give better guesses (guess={...})")
+    best = fits.get("guess") or fits["data"]
+    other = fits.get("data")
+    if best is not other and other is not None and _better(other, best):
+        best = other
+    for warning in caught[best.start]:
+        warnings.warn(warning.message, warning.category, stacklevel=3)
+    if best.start == "guess":
+        return best
+    if "guess" in failures:
+        why = "it does not integrate"
+    elif not fits["guess"].converged:
+        why = f"it did not converge: {fits['guess'].status}"
+    else:
+        why = f"it converged to a worse minimum, sd {fits['guess'].sd:.4g} against {best.sd:.4g}"
+    note = f"the fit from the given guess lost to the fit from the data-based start ({why})"
     warnings.warn(note, StartWarning, stacklevel=3)
-    return dataclasses.replace(again, message=f"{note}; {again.message}", warnings=(note, *again.warnings))
+    return dataclasses.replace(best, message=f"{note}; {best.message}", warnings=(note, *best.warnings))
+
+
+def _better(a: FitResult, b: FitResult) -> bool:
+    """Whether fit `a` beats fit `b`: converged before not; then a smaller sum of
+    squares by more than the integration resolves (`policy.RESOLUTION` standard
+    errors: ``RESOLUTION^2 sd^2``), so one minimum reached from two starts is a tie."""
+    if a.converged != b.converged:
+        return a.converged
+    return b.ssr - a.ssr > policy.RESOLUTION**2 * min(a.sd, b.sd) ** 2
+
+
+def check_options(solver, max_iterations) -> None:
+    """Raise `ParameterError` for an unknown solver or an unusable iteration budget
+    (not a positive integer, or above `policy.LIMITS`), before any work."""
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver) and (not isinstance(solver, str)
+                                                                   or solver not in policy.SOLVERS):
+        raise ParameterError(f"unknown solver {solver!r}; use one of {', '.join(policy.SOLVERS)}")
+    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
+        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
+    policy.check_limit("max_iterations", int(max_iterations), "max_iterations")
 
 
 def corrections(problem: Problem, solver, max_iterations: int, *, slots: int = 1,
@@ -147,11 +179,7 @@ def solve(
     converged fit of least sum of squares among its candidates), else the last
     solver's best.
     """
-    if not isinstance(solver, optx.AbstractLeastSquaresSolver) and (not isinstance(solver, str)
-                                                                   or solver not in policy.SOLVERS):
-        raise ParameterError(f"unknown solver {solver!r}; use one of {', '.join(policy.SOLVERS)}")
-    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
-        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
+    check_options(solver, max_iterations)
     candidates = np.atleast_2d(np.asarray(start, dtype=float))
     members = [problem.member(candidates)] + [problem.member(c) for c in candidates] * (len(candidates) > 1)
     attempts = policy.attempts(solver)

@@ -52,6 +52,30 @@ RESOLUTION = 0.01
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 
+#: Limits on sizes that would exhaust memory, checked before any work (`check_limit`):
+#: the solver keeps ~100 bytes of history per step, and `synthesize` ~100 bytes per
+#: station. Raise one with its environment variable (``FREEFLIGHT_MAX_ITERATIONS``,
+#: ``FREEFLIGHT_MAX_STATIONS``: stations of all flights of one `synthesize` call).
+LIMITS = {"max_iterations": 100_000, "max_stations": 10_000_000}
+
+
+def check_limit(name: str, value: int, what: str) -> None:
+    """Raise `ParameterError` if `value` exceeds the limit `name` (of `LIMITS`, or its
+    environment variable); `what` says which argument gave it."""
+    import os
+
+    from ._errors import ParameterError
+
+    variable = f"FREEFLIGHT_{name.upper()}"
+    try:
+        limit = int(os.environ.get(variable, LIMITS[name]))
+    except ValueError:
+        raise ParameterError(f"{variable}={os.environ[variable]!r} is not an integer") from None
+    if value > limit:
+        raise ParameterError(f"{what} = {value:,} is above the limit of {limit:,} {name.split('_')[1]} "
+                             f"(it would exhaust memory); set {variable} to raise it")
+
+
 #: Start candidates per member in one compiled solve: a member with fewer has the
 #: rest padded (never evaluated), so that one program serves every call.
 CANDIDATES = 4

@@ -29,18 +29,18 @@ holds the input data is never replaced.
 from __future__ import annotations
 
 import datetime
-import json
+import errno
+import hashlib
 import os
 import pathlib
 import re
 import shutil
-import tempfile
 from collections.abc import Iterable
 
 import numpy as np
 
 from ._errors import DataError
-from ._io import write_text_atomic
+from ._io import check_output, clean_stale, dumps, temporary_name, write_text
 
 __all__ = ["write_report", "check_report_folder"]
 
@@ -68,9 +68,13 @@ def _with_unit(label: str, unit: str) -> str:
     return f"{label} ({unit})" if unit else label
 
 
-def _safe(name: str) -> str:
-    """A file-name-safe form of a flight or profile name."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "flight"
+def _safe(name: str, limit: int = 64) -> str:
+    """A file-name-safe form of a flight or profile name: at most `limit` characters
+    (a longer name is cut and keeps a hash of the whole, so names stay distinct)."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "flight"
+    if len(safe) > limit:
+        safe = f"{safe[:limit - 9]}-{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    return safe
 
 
 # -- figures -----------------------------------------------------------------------------
@@ -270,32 +274,32 @@ def _inside(path: pathlib.Path, folder: pathlib.Path) -> bool:
         return False
 
 
-def check_report_folder(directory, *, force: bool = False, inputs: Iterable = ()) -> pathlib.Path:
-    """Check that a report can be written to `directory` (before any long work).
+def check_report_folder(directory, *, force: bool = False, inputs: Iterable = (),
+                        label: str = "report folder") -> pathlib.Path:
+    """Check that a report can be written to `directory` (before any long work, and
+    again when it is written).
 
     **Arguments:** `directory`: the report folder; `force`: allow replacing an existing
-    freeflight report there; `inputs`: input data files that must survive.
+    freeflight report there; `inputs`: input data files that must survive; `label`:
+    how messages name the folder (the CLI says ``--report``).
 
     **Returns:** the folder as a `pathlib.Path`. Raises `DataError` when the folder
     exists and is not empty and `force` is not given, when it is not a freeflight
-    report folder, when it holds (or is) an input file or the current folder, or when its
-    parent folder does not exist.
+    report folder, when it holds (or is) an input file or the current folder, or when
+    its parent folder does not exist or does not accept new files (`check_output`).
     """
-    folder = pathlib.Path(directory)
-    for source in inputs:
-        if source is not None and _inside(pathlib.Path(source), folder):
-            raise DataError(f"report folder {folder} holds the input data {source}; choose another folder")
+    if directory is not None and str(os.fspath(directory)).strip():
+        for source in inputs:
+            if source is not None and _inside(pathlib.Path(source), pathlib.Path(directory)):
+                raise DataError(f"{label} {directory} holds the input data {source}; choose another folder")
+    folder = check_output(directory, label=label, folder=True, how="--force (force=True)")
     if _inside(pathlib.Path.cwd(), folder):  # the folder is replaced as a whole: not under our feet
-        raise DataError(f"report folder {folder} is (or holds) the current folder; choose a folder of its own")
-    if not folder.parent.is_dir():
-        raise DataError(f"report folder {folder}: parent folder {folder.parent} does not exist")
-    if folder.exists() and not folder.is_dir():
-        raise DataError(f"report folder {folder} exists and is not a folder")
+        raise DataError(f"{label} {folder} is (or holds) the current folder; choose a folder of its own")
     if folder.is_dir() and any(folder.iterdir()):
         if not (folder / MARKER).exists():
-            raise DataError(f"report folder {folder} exists and is not a freeflight report; refusing to replace it")
+            raise DataError(f"{label} {folder} exists and is not a freeflight report; refusing to replace it")
         if not force:
-            raise DataError(f"report folder {folder} exists; pass --force (force=True) to replace it")
+            raise DataError(f"{label} {folder} exists; pass --force (force=True) to replace it")
     return folder
 
 
@@ -330,16 +334,20 @@ def write_report(subject, directory, *, force: bool = False, source=None, length
     fit, diagnosis = _fits_of(subject)
     source = source if source is not None else _source_of(fit)
     folder = check_report_folder(directory, force=force, inputs=[source, _source_of(fit)]).resolve()
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    clean_stale(folder.parent)
+    staging = folder.parent / temporary_name()
+    staging.mkdir(mode=0o700)
     try:
         text = _compose(staging, fit, diagnosis, source=source, length_unit=length_unit, command=command)
-        write_text_atomic(staging / "report.md", text)
-        payload = subject.to_dict()
-        write_text_atomic(staging / ("diagnosis.json" if diagnosis else "fit.json"),
-                          json.dumps(payload, indent=2, allow_nan=False) + "\n")
-        write_text_atomic(staging / MARKER, "written by freeflight; `--force` may replace this folder\n")
+        write_text(staging / "report.md", text, label="report")
+        write_text(staging / ("diagnosis.json" if diagnosis else "fit.json"), dumps(subject.to_dict()) + "\n",
+                   label="report")
+        write_text(staging / MARKER, "written by freeflight; `--force` may replace this folder\n", label="report")
         _share(staging)
-        _publish(staging, folder)
+        check_report_folder(folder, force=force, inputs=[source, _source_of(fit)])  # again, now
+        _publish(staging, folder, force)
+    except OSError as exc:
+        raise DataError(f"report folder {folder}: cannot write ({exc.strerror or exc})") from None
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
@@ -356,12 +364,20 @@ def _share(folder: pathlib.Path) -> None:
         path.chmod(0o666 & ~umask)
 
 
-def _publish(staging: pathlib.Path, folder: pathlib.Path) -> None:
-    """Move the finished `staging` folder to `folder`, replacing an old report there."""
-    if not folder.exists():
+def _publish(staging: pathlib.Path, folder: pathlib.Path, force: bool) -> None:
+    """Move the finished `staging` folder to `folder`. A rename onto a missing or empty
+    folder is atomic, and fails if the folder filled meanwhile (another run): that
+    report is left alone unless `force`, which retires it first."""
+    try:
         os.rename(staging, folder)
         return
-    retired = folder.parent / f".{folder.name}.old-{os.getpid()}-{id(staging):x}"
+    except OSError as exc:
+        if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+            raise
+        if not force:
+            raise DataError(f"report folder {folder} was written by someone else while freeflight worked; "
+                            "left alone (pass --force to replace it)") from None
+    retired = folder.parent / temporary_name("old")
     os.rename(folder, retired)
     try:
         os.rename(staging, folder)

@@ -17,7 +17,6 @@ Conventions, stated once:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import types
 import warnings
@@ -28,6 +27,7 @@ import numpy as np
 from . import _statistics
 from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning
+from ._text import cell, number
 
 # Pairs correlated above this, with a relative error above `POOR_RELATIVE_ERROR`,
 # are reported as poorly determined.
@@ -85,7 +85,9 @@ class FitResult:
     `sd_per_flight`, `sd_per_channel`, `sd_history`, `covariance` and `correlation`
     (over `free`), `jacobian` (of the residual vector with respect to `free` at the
     solution), `fitted` and `residuals` (``{flight: {channel: array at the
-    stations}}``, NaN where not measured), `warnings`.
+    stations}}``, NaN where not measured), `warnings`, `start` (where the corrections
+    started: ``"data"``, the model's data-based starting values, or ``"guess"``, the
+    user's guess with data-based values for what it does not name).
     """
 
     problem: object
@@ -108,6 +110,7 @@ class FitResult:
     warnings: tuple[str, ...]
     jacobian: np.ndarray
     steps: int = 0
+    start: str = "data"
 
     # -- derived -----------------------------------------------------------------------
 
@@ -210,24 +213,27 @@ class FitResult:
             f"## Fit of `{self.model.name}` to {len(self.flights)} flight(s)",
             "",
             f"- status: **{self.status}**{'' if self.converged else ' (NOT converged)'} after "
-            f"{self.iterations} iteration(s), solver {self.solver}; {self.message}",
+            f"{self.iterations} iteration(s), solver {self.solver}, from the "
+            f"{'guess' if self.start == 'guess' else 'data-based start'}; {self.message}",
             f"- measured values: {self.n_observations}, free unknowns: {self.n_free}",
-            f"- standard deviation: {self.sd:.6g} (history: {', '.join(f'{s:.4g}' for s in self.sd_history)})",
-            f"- per flight: {', '.join(f'{k} {v:.4g}' for k, v in self.sd_per_flight.items())}",
-            f"- per channel: {', '.join(f'{k} {v:.4g}' for k, v in self.sd_per_channel.items())}",
-            f"- SSR {self.ssr:.6g}, AIC {self.aic:.2f}, BIC {self.bic:.2f}",
+            f"- standard deviation: {number(self.sd, 6)} (history: {', '.join(number(s) for s in self.sd_history)})",
+            f"- per flight: {', '.join(f'{k} {number(v)}' for k, v in self.sd_per_flight.items())}",
+            f"- per channel: {', '.join(f'{k} {number(v)}' for k, v in self.sd_per_channel.items())}",
+            f"- SSR {number(self.ssr, 6)}, AIC {number(self.aic, 6)}, BIC {number(self.bic, 6)}"
+            + (" (undefined: the fit is exact, zero sum of squares)" if self.ssr == 0 else ""),
             "",
             "| parameter | value | std. error | relative | |",
             "|---|---|---|---|---|",
         ]
         for p in self.parameters.values():
             if p.fixed:
-                lines.append(f"| {p.name} | {p.value:.6g} | | | fixed |")
+                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | | | fixed |")
             elif not p.determined:
-                lines.append(f"| {p.name} | {p.value:.6g} | undetermined | | not determined by the data |")
+                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | undetermined | | not determined by the data |")
             else:
                 rel = p.relative_error
-                lines.append(f"| {p.name} | {p.value:.6g} | {p.stderr:.3g} | {'' if rel is None else f'{100 * rel:.3g}%'} | |")
+                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | {number(p.stderr, 3)} | "
+                             f"{'' if rel is None else number(100 * rel, 3) + '%'} | |")
         pairs = self.correlated_pairs(correlation_threshold)
         if pairs:
             lines += ["", f"Correlations above {correlation_threshold}:", ""]
@@ -257,6 +263,7 @@ class FitResult:
             "status": self.status,
             "message": self.message,
             "solver": self.solver,
+            "start": self.start,
             "iterations": self.iterations,
             "sd": self.sd,
             "sd_per_flight": dict(self.sd_per_flight),
@@ -274,14 +281,15 @@ class FitResult:
             "warnings": list(self.warnings),
         }
 
-    def to_json(self, path=None, *, indent: int = 2) -> str:
-        """The result as JSON text; also written (atomically) to `path` if given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=False)
-        if path is not None:
-            from ._io import write_text_atomic
+    def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
+        """The result as strict JSON text (`freeflight._io.dumps`: non-finite numbers are
+        null and listed under ``"non_finite"``); also written atomically to `path` when
+        given. An existing file is replaced only with ``overwrite=True``; the file the
+        flights were read from, never (`DataError`)."""
+        from ._io import to_json
 
-            write_text_atomic(path, text + "\n")
-        return text
+        return to_json(self.to_dict(), path, indent=indent, overwrite=overwrite,
+                       inputs=[getattr(self.flights, "source", None)])
 
     def to_dataframe(self):
         """A pandas DataFrame: one row per parameter (value, stderr, relative, fixed,

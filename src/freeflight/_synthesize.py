@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from . import _policy as policy
 from . import models as catalog
 from ._data import Flight, Flights
 from ._errors import DataError, ParameterError
@@ -80,8 +81,12 @@ def synthesize(
     is not positive), `SimulationError` if an integration fails.
     """
     model = catalog.get(model)
-    x = _stations(stations, length, first)
     count = _count(flights)
+    if np.ndim(stations) == 0 and isinstance(stations, (int, float, np.integer, np.floating)) and stations > 0:
+        policy.check_limit("max_stations", int(min(stations, 2**62)) * count, "stations x flights")
+    x = _stations(stations, length, first)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise ParameterError(f"seed must be a non-negative integer, not {seed!r}")
     names = [f"sim{i + 1}" for i in range(count)]
     overrides = _per_flight(per_flight, names)
     sd = _noise(noise)

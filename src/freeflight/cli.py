@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import os
 import pathlib
+import re
 import shlex
 import sys
 import time
@@ -40,6 +42,7 @@ import warnings
 from collections.abc import Callable
 
 from ._errors import FreeflightError, IdentifiabilityWarning, ModelError, ParameterError
+from ._text import number
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT = 0, 1, 2
 PROG = "freeflight"
@@ -66,20 +69,35 @@ class _Parser(argparse.ArgumentParser):
 # -- parsing NAME=VALUE --------------------------------------------------------------------
 
 
+#: A number as the command line accepts it: ASCII digits, optional sign, decimal point
+#: and exponent; no ``_`` separators, no other scripts' digits, no inf or nan.
+NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+INTEGER = re.compile(r"[+-]?[0-9]+")
+
+
+def _number(text: str) -> float | None:
+    """The finite number `text` spells (strictly, `NUMBER`), else None."""
+    text = text.strip()
+    if not NUMBER.fullmatch(text):
+        return None
+    value = float(text)
+    return value if math.isfinite(value) else None
+
+
 def _assignments(pairs, option: str) -> dict[str, float]:
-    """``["C2=0", "alpha0[run575]=12.5"]`` -> ``{"C2": 0.0, ...}``, by `float()` only."""
+    """``["C2=0", "alpha0[run575]=12.5"]`` -> ``{"C2": 0.0, ...}``: the value after the
+    last ``=`` (so a flight named ``run=1`` is addressed as ``C3[run=1]=0.02``), parsed
+    strictly (`NUMBER`), never evaluated."""
     values: dict[str, float] = {}
     for pair in pairs or ():
-        name, equals, text = pair.partition("=")
+        name, equals, text = pair.rpartition("=")
         name = name.strip()
         if not equals or not name:
             raise ParameterError(f"{option} {pair!r}: expected NAME=VALUE")
-        try:
-            value = float(text)
-        except ValueError:
-            raise ParameterError(f"{option} {pair!r}: {text.strip()!r} is not a number") from None
-        if value != value or value in (float("inf"), float("-inf")):
-            raise ParameterError(f"{option} {pair!r}: value must be finite")
+        value = _number(text)
+        if value is None:
+            raise ParameterError(f"{option} {pair!r}: {text.strip()!r} is not a number "
+                                 "(a finite one, ASCII digits, e.g. 0.0195 or -2e-5)")
         if name in values:
             raise ParameterError(f"{option}: {name!r} is given twice")
         values[name] = value
@@ -130,6 +148,9 @@ def _import_file(path: pathlib.Path):
     sys.modules[module_name] = module  # dataclasses and pickling-free lookups need it
     try:
         spec.loader.exec_module(module)
+    except SystemExit as exit_:  # a model file does not end the program
+        del sys.modules[module_name]
+        raise ModelError(f"model file {path}: calls sys.exit({exit_.code!r}) while being loaded") from None
     except Exception as error:  # the user's code: report it, in one line
         del sys.modules[module_name]
         if isinstance(error, FreeflightError):
@@ -141,36 +162,35 @@ def _import_file(path: pathlib.Path):
 # -- output paths --------------------------------------------------------------------------
 
 
-def _same_path(a, b) -> bool:
-    a, b = pathlib.Path(a), pathlib.Path(b)
+def _check_output(path, option: str, args, inputs=()) -> pathlib.Path | None:
+    """`freeflight._io.check_output` for ``--json``/``--out`` (None for ``-``, stdout)."""
+    from ._io import check_output
+
+    if path == "-":
+        return None
+    return check_output(path, label=option, inputs=inputs, replace=args.force, how="--force")
+
+
+def _write_json(subject, args) -> None:
+    from ._io import dumps, write_text
+
+    text = dumps(subject.to_dict()) + "\n"
+    if args.json == "-":
+        _print(text, end="")
+        return
+    write_text(args.json, text, label="--json", inputs=[args.data], replace=args.force, how="--force")
+    _announce(args, f"json: {args.json}")
+
+
+def _print(text: str, **options) -> None:
+    """Print results to stdout; a reader that went away (``| head``) ends the printing,
+    not the run (the outputs are written before, and the exit status stays the fit's)."""
     try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return a.resolve() == b.resolve()
-
-
-def _check_output_file(path, *, option: str, inputs=(), force: bool = False) -> pathlib.Path:
-    """Refuse an output file that is an input, exists (without --force), is a folder,
-    or lies in a folder that does not exist; before any long work."""
-    from ._errors import DataError
-
-    path = pathlib.Path(path)
-    for source in inputs:
-        if source is not None and _same_path(path, source):
-            raise DataError(f"{option} {path}: refusing to write over the input data file {source}")
-    if path.is_dir():
-        raise DataError(f"{option} {path}: is a folder")
-    if path.exists() and not force:
-        raise DataError(f"{option} {path} exists; pass --force to replace it")
-    if not path.parent.is_dir():
-        raise DataError(f"{option} {path}: folder {path.parent} does not exist")
-    return path
-
-
-def _write_json(subject, path) -> None:
-    from ._io import write_text_atomic
-
-    write_text_atomic(path, subject.to_json() + "\n")
+        print(text, flush=True, **options)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python flushes stdout again at exit
+        os.close(devnull)
 
 
 # -- progress and the iteration log --------------------------------------------------------
@@ -188,8 +208,8 @@ class IterationLog:
                   "largest relative correction", file=self.stream)
         elif record.iteration == 0:
             print("  (restarted with another solver)", file=self.stream)
-        correction = "" if record.iteration == 0 else f"{record.max_relative_correction:.3g}"
-        print(f"{record.iteration:>9}  {record.sd:>12.6g}  {correction}", file=self.stream, flush=True)
+        correction = "" if record.iteration == 0 else number(record.max_relative_correction, 3)
+        print(f"{record.iteration:>9}  {number(record.sd, 6):>12}  {correction}", file=self.stream, flush=True)
         self.lines += 1
 
     def replay(self, result, title: str) -> None:
@@ -199,7 +219,7 @@ class IterationLog:
         for record in result.log:
             self(record)
         if not result.log:
-            print(f"  sd {result.sd:.6g} after {result.iterations} iteration(s), {result.status} "
+            print(f"  sd {number(result.sd, 6)} after {result.iterations} iteration(s), {result.status} "
                   "(per-iteration log not recorded)", file=self.stream)
 
 
@@ -267,32 +287,35 @@ def _fit_options(args) -> dict:
 def _load_inputs(args):
     from ._data import read_flights
 
-    flights = read_flights(args.data)
-    model = load_model(args.model)
     inputs = [args.data]
-    if args.json:
-        _check_output_file(args.json, option="--json", inputs=inputs, force=args.force)
-    if args.report:
+    if args.json is not None:  # every output is checked before any work
+        _check_output(args.json, "--json", args, inputs)
+    if args.report is not None:
+        from ._io import same_file
         from ._report import check_report_folder
 
-        check_report_folder(args.report, force=args.force, inputs=inputs)
-        if args.json and _same_path(pathlib.Path(args.json).parent, args.report):
+        check_report_folder(args.report, force=args.force, inputs=inputs, label="--report")
+        if args.json not in (None, "-") and same_file(pathlib.Path(args.json).parent, args.report):
             from ._errors import DataError
 
             raise DataError(f"--json {args.json}: inside the --report folder, which is replaced as a whole")
+    flights = read_flights(args.data)
+    model = load_model(args.model)
     return flights, model
 
 
-def _write_outputs(args, subject) -> None:
-    if args.json:  # first: the cheapest and the one scripts wait for
-        _write_json(subject, args.json)
-        _announce(args, f"json: {args.json}")
-    if args.report:
+def _write_outputs(args, subject, summary: str) -> None:
+    """The outputs, then the summary on stdout (unless the JSON goes there)."""
+    if args.json is not None:  # first: the cheapest and the one scripts wait for
+        _write_json(subject, args)
+    if args.report is not None:
         from ._report import write_report
 
         path = write_report(subject, args.report, force=args.force, source=args.data,
                             length_unit=args.length_unit, command=args.command_line)
         _announce(args, f"report: {path}")
+    if args.json != "-":
+        _print(summary)
 
 
 def _announce(args, text: str) -> None:
@@ -319,8 +342,9 @@ def _validate(model, flights, options) -> None:
 
 
 def command_fit(args) -> int:
-    from ._fit import fit
+    from ._fit import check_options, fit
 
+    check_options(args.solver, args.max_iterations)
     flights, model = _load_inputs(args)
     options = _fit_options(args)
     _validate(model, flights, options)
@@ -328,8 +352,7 @@ def command_fit(args) -> int:
     log = None if args.quiet else IterationLog(sys.stderr, _channel_unit(model))
     result = fit(model, flights, **options, solver=args.solver, max_iterations=args.max_iterations,
                  on_iteration=log)
-    print(result.summary())
-    _write_outputs(args, result)
+    _write_outputs(args, result, result.summary())
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
@@ -363,8 +386,7 @@ def command_diagnose(args) -> int:
     _validate(model, flights, options)
     _announce(args, f"diagnosing {model.name} on {len(flights)} flight(s) from {args.data}")
     diagnosis = _diagnose(args, model, flights, options)
-    print(diagnosis.summary())
-    _write_outputs(args, diagnosis)
+    _write_outputs(args, diagnosis, diagnosis.summary())
     return _diagnosis_status(diagnosis)
 
 
@@ -374,16 +396,16 @@ def command_demo(args) -> int:
     from .data import bundled
 
     source = bundled("gemini.csv")
-    check_report_folder(args.out, force=args.force, inputs=[source])
+    check_report_folder(args.out, force=args.force, inputs=[source], label="--out")
     flights = read_flights(source)
     _announce(args, f"freeflight demo: four Gemini-like flights ({source})\n"
                     "fitting pitch-cubic (Chapman & Kirk Eq. 2) and looking for what it gets wrong ...")
     model = load_model("pitch-cubic")
     diagnosis = _diagnose(args, model, flights, {})
-    print(diagnosis.summary())
     path = write_report(diagnosis, args.out, force=args.force, source=source, length_unit="ft",
                         command=args.command_line)
-    print(f"\nreport written to {path.resolve()}")
+    _print(diagnosis.summary())
+    _print(f"\nreport written to {path.resolve()}")
     return _diagnosis_status(diagnosis)
 
 
@@ -397,7 +419,9 @@ def command_simulate(args) -> int:
     for name, value in _assignments(args.set, "--set").items():
         base, flight = split_name(name)  # C3[sim2]=0.019 sets one flight's value
         (per_flight.setdefault(flight, {}) if flight else values)[base] = value
-    _check_output_file(args.out, option="--out", force=args.force)
+    from ._io import check_output
+
+    check_output(args.out, label="--out", replace=args.force, how="--force")
     flights = synthesize(model, values, stations=args.stations, length=args.length, flights=args.flights,
                          noise=args.noise, seed=args.seed, first=args.first, per_flight=per_flight or None)
     path = write_flights(flights, args.out, overwrite=args.force)
@@ -416,23 +440,27 @@ def command_models(args) -> int:
 # -- the parser ----------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+def _integer(text: str, least: int) -> int:
+    if not INTEGER.fullmatch(text.strip()):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (ASCII digits)")
+    value = int(text)
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least {least}")
     return value
 
 
+def _positive_int(text: str) -> int:
+    return _integer(text, 1)
+
+
+def _seed(text: str) -> int:
+    return _integer(text, 0)
+
+
 def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if value != value or abs(value) == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+    value = _number(text)
+    if value is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (a finite one, ASCII digits, e.g. 0.3 or 1e-3)")
     return value
 
 
@@ -447,10 +475,10 @@ def _add_fit_arguments(parser) -> None:
     parser.add_argument("--free", nargs="+", action="extend", metavar="NAME",
                         help="fit a coefficient the model holds fixed by default (e.g. M of tricyclic)")
     parser.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
-                        help="starting values (override the model's data-based start)")
+                        help="starting values: fitted beside the data-based start, the better fit kept")
     parser.add_argument("--length-unit", default="ft", metavar="UNIT",
                         help="unit of the stations x, for report labels (default ft)")
-    parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md)")
+    parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead of the summary")
     parser.add_argument("--report", metavar="DIR", help="write report.md with PNG figures to DIR")
     _add_common(parser)
 
@@ -501,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="distance of the first station (default 0)")
     simulate.add_argument("--noise", type=_finite_float, default=0.0, metavar="SD",
                           help="Gaussian noise added to every channel (default 0)")
-    simulate.add_argument("--seed", type=int, default=0, metavar="S", help="noise seed (default 0)")
+    simulate.add_argument("--seed", type=_seed, default=0, metavar="S", help="noise seed (default 0)")
     simulate.add_argument("--flights", type=_positive_int, default=1, metavar="K", help="number of flights")
     simulate.add_argument("--out", required=True, metavar="data.csv", help="the CSV file to write")
     _add_common(simulate)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import types
 from collections.abc import Mapping
@@ -18,6 +17,7 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Model
+from .._text import number
 
 #: What each status (`solver.STATUS`) means for the user.
 _MESSAGES = {
@@ -148,7 +148,7 @@ class BatchResult:
             for j, base in enumerate(self.free):
                 v, e = self.values[ok, j], self.stderr[ok, j]
                 lines.append(f"| {base} | {np.mean(v):.6g} | {np.std(v):.3g} | {np.median(v):.6g} | "
-                             f"{np.nanmedian(e) if np.isfinite(e).any() else float('nan'):.3g} |")
+                             f"{number(np.nanmedian(e) if np.isfinite(e).any() else None, 3)} |")
         failed = [name for name, c in zip(self.flights, ok) if not c]
         if failed:
             shown = ", ".join(failed[:10]) + (f", ... ({len(failed)} in all)" if len(failed) > 10 else "")
@@ -195,11 +195,11 @@ class BatchResult:
         return {"model": self.model.name, "free": list(self.free), "n_flights": len(self),
                 "n_converged": self.n_converged, "info": info, "flights": flights}
 
-    def to_json(self, path=None, *, indent: int = 2) -> str:
-        """`to_dict` as JSON text, also written to `path` when given."""
-        text = json.dumps(self.to_dict(), indent=indent)
-        if path is not None:
-            from .._io import write_text_atomic
+    def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
+        """`to_dict` as strict JSON text (`freeflight._io.dumps`: non-finite numbers are
+        null and listed under ``"non_finite"``); also written atomically to `path` when
+        given. An existing file is replaced only with ``overwrite=True``; so the data file
+        survives."""
+        from .._io import to_json
 
-            write_text_atomic(path, text + "\n")
-        return text
+        return to_json(self.to_dict(), path, indent=indent, overwrite=overwrite)

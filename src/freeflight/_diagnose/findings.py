@@ -11,11 +11,12 @@ numbers become ``null`` in JSON.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from collections.abc import Mapping
 
 import numpy as np
+
+from .._text import cell, number
 
 
 def _plain(value):
@@ -31,12 +32,6 @@ def _plain(value):
     if isinstance(value, (float, np.floating)):
         return float(value) if math.isfinite(value) else None
     return value
-
-
-def _number(value, digits=4) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "—"
-    return f"{value:.{digits}g}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,12 +112,12 @@ class Finding:
 
     def _row(self) -> str:
         added = ", ".join(
-            f"{n} = {_number(v['value'])} ± {_number(v['stderr'], 2)}" for n, v in self.parameters.items()
+            f"{n} = {number(v['value'])} ± {number(v['stderr'], 2)}" for n, v in self.parameters.items()
         ) or "—"
         verdict = "**yes**" if self.accepted else ("no" if self.after is not None and self.converged else "failed")
-        return (f"| {self.effect} | {self.target or '—'} | {self.label or '—'} | {added} | "
-                f"{_number(self.sd_before)} | {_number(self.sd_after)} | {_number(self.p_value, 3)} | "
-                f"{_number(self.delta_bic, 4)} | {_number(self.holdout_gain, 3)} | {verdict} |")
+        return (f"| {cell(self.effect)} | {cell(self.target or '—')} | {cell(self.label or '—')} | {cell(added)} | "
+                f"{number(self.sd_before)} | {number(self.sd_after)} | {number(self.p_value, 3)} | "
+                f"{number(self.delta_bic, 4)} | {number(self.holdout_gain, 3)} | {verdict} |")
 
 
 _TABLE_HEAD = ("| effect | target | candidate | added | sd before | sd after | p | ΔBIC | holdout gain | accepted |\n"
@@ -208,11 +203,12 @@ class Diagnosis:
             "notes": list(self.notes),
         })
 
-    def to_json(self, path=None, *, indent: int = 2) -> str:
-        """The diagnosis as JSON text; also written (atomically) to `path` if given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=False)
-        if path is not None:
-            from .._io import write_text_atomic
+    def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
+        """The diagnosis as strict JSON text (`freeflight._io.dumps`: non-finite numbers are
+        null and listed under ``"non_finite"``); also written atomically to `path` when
+        given. An existing file is replaced only with ``overwrite=True``; the file the
+        flights were read from, never (`DataError`)."""
+        from .._io import to_json
 
-            write_text_atomic(path, text + "\n")
-        return text
+        return to_json(self.to_dict(), path, indent=indent, overwrite=overwrite,
+                       inputs=[getattr(self.base.flights, "source", None)])
