@@ -8,6 +8,24 @@ its residual function::
 with zeros where nothing was measured, and its Jacobian by forward-mode
 differentiation through the integrator (the paper's parametric differentiation;
 `freeflight._evaluate`).
+
+What `Problem.build` refuses, in one place for `fit`, `fit_batch` and `diagnose`:
+
+- data the model cannot use (`DataError`, naming the flight and column): a missing
+  channel or input, too few measured values, and any value the model reads (the
+  stations ``x``, the measured channels, the known constants and profiles) of
+  magnitude `LARGEST` (1e15) or more (`magnitude_problem`). At that size the
+  products a fit forms stay far inside float64's range (~1.8e308): squared
+  residuals in sums of squares, cubes in the cubic models' moments, the starting
+  values' integrals of cubes over x (``|alpha|^3 x^2`` <= 1e75) and their squares
+  in the Jacobian's normal products (<= 1e150); beyond it they overflow, and the
+  host's LAPACK (the starting-value least squares, the covariance SVD) prints to
+  stderr and fails. 1e15 is also where float64 stops resolving a unit (2^53 ~ 9e15),
+  and no measurement in any unit comes near it (a range of 1e5 ft in micrometres is
+  3e10). `fit_batch` gives such a flight the status ``"refused"`` instead, so
+  that the other flights still fit.
+- a problem with nothing to fit (`ParameterError`): every unknown fixed
+  (`check_free`).
 """
 
 from __future__ import annotations
@@ -25,9 +43,43 @@ from ._data import Flights, as_flights
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._evaluate import Evaluation, Member
 from ._model import Model
-from ._parameters import Layout, split_name
+from ._parameters import Layout, mapping_argument, parameter_value, split_name
 from ._simulate import FlightArrays, Integrator, stack_flights
 from ._start import default_start
+
+#: Values a fit reads (stations, measured channels, known constants and profiles)
+#: must be below this in magnitude (see the module docstring).
+LARGEST = 1e15
+
+
+def magnitude_problem(model: Model, flight) -> str | None:
+    """Why `flight` holds a value too large for `model` to fit (the first one, in
+    the order x, measured channels, known constants, profiles), as a one-line
+    message naming the flight, row (the station's 1-based position in the flight, in
+    x order: "row 4 of the flight", not a line of the file), x, column and the
+    limit; None when every value is below `LARGEST`.
+    Columns the model does not read are not looked at."""
+    columns = [("x", flight.x)] + [(name, flight.columns[name]) for name in
+                                   (*model.channel_names, *model.constants, *model.profiles)
+                                   if name in flight.columns]
+    for name, values in columns:
+        with np.errstate(invalid="ignore"):
+            large = np.abs(np.asarray(values, dtype=float)) >= LARGEST  # NaN (not given) is never large
+        if large.any():
+            i = int(np.argmax(large))
+            return (f"flight {flight.name!r}, row {i + 1} of the flight (x = {float(flight.x[i])!r}), column {name!r}: "
+                    f"{float(values[i])!r} is beyond the magnitude limit of {LARGEST:g} on the values a fit reads; "
+                    "rescale the data (other units)")
+    return None
+
+
+def check_free(layout: Layout) -> None:
+    """Raise `ParameterError` when `layout` leaves nothing to fit (every unknown
+    fixed); `Problem.build` and `fit_batch` call it."""
+    if not layout.free:
+        bases = ", ".join(dict.fromkeys(layout.base[n] for n in layout.fixed))
+        raise ParameterError(f"every unknown is fixed ({bases}); nothing to fit: free one, or use simulate to "
+                             "evaluate")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -56,12 +108,18 @@ class Problem:
     ) -> "Problem":
         """Check `flights` against `model`, resolve the parameter choices.
 
-        Raises `DataError` for data the model cannot use and `ParameterError` for
-        unknown or unusable parameter names.
+        Raises `DataError` for data the model cannot use (a value of magnitude
+        `LARGEST` or more among them: `magnitude_problem`) and `ParameterError` for
+        unknown or unusable parameter names, or when every unknown is fixed.
         """
         flights = as_flights(flights)
         data = stack_flights(model, flights)
+        for flight in flights:
+            problem = magnitude_problem(model, flight)
+            if problem:
+                raise DataError(problem)
         layout = Layout.build(model, flights.names, fix=fix, per_flight=per_flight, free=free)
+        check_free(layout)
         problem = cls(model, flights, layout, integrator or Integrator(), data)
         problem._check_counts()
         problem._check_units()
@@ -128,21 +186,20 @@ class Problem:
         `solve` takes them as they are and chooses inside its compiled program."""
         layout = self.layout
         chosen: dict[str, float] = {}
-        for given, value in dict(guess or {}).items():
+        for given, value in mapping_argument(guess, "guess").items():
             for name in layout.resolve(given):
                 if name in layout.fixed:
                     raise ParameterError(f"guess {given!r}: {name} is fixed (at {layout.fixed[name]:g})")
                 # A bracketed guess beats a base-name guess for the same parameter.
                 if split_name(given)[1] is not None or name not in chosen:
-                    chosen[name] = _number(value, given)
+                    chosen[name] = parameter_value(value, f"guess {given!r}")
         shared_fixed = {layout.base[n]: v for n, v in layout.fixed.items() if layout.flight[n] is None}
         defaults = default_start(self.model, self.flights, shared_fixed)
         candidates = [{}]
-        measured = np.asarray(self.data.measured)[np.asarray(self.data.mask) > 0]
-        sane = measured.size > 0 and np.max(np.abs(measured)) < 1e100  # else no heuristic: LAPACK on 1e300 complains
-        if self.model.start is not None and sane and not set(layout.free) <= set(chosen):
-            try:
-                suggested = self.model.start(self.model, self.flights, shared_fixed) or {}
+        if self.model.start is not None and not set(layout.free) <= set(chosen):
+            try:  # a heuristic's values are checked below: its overflows need no warning
+                with np.errstate(all="ignore"):
+                    suggested = self.model.start(self.model, self.flights, shared_fixed) or {}
             except Exception as error:  # a start heuristic must never stop a fit
                 warnings.warn(f"model {self.model.name!r}: starting-value estimate failed ({error}); using defaults",
                               stacklevel=3)
@@ -202,16 +259,32 @@ class Problem:
         return np.asarray(_evaluate.observed(self.evaluation, jnp.asarray(theta), self.member(theta)))
 
     def failed_flights(self, theta) -> list[str]:
-        """Names of the flights whose integration fails at `theta`."""
+        """The flights whose evaluation fails at `theta`, for a message: a flight
+        whose integration fails by its name alone (``run575``: where it failed is not
+        kept), one that integrates but whose residuals or Jacobian are not finite
+        there (an overflow) by its name and the first row where they are not
+        (``run575 (row 4 of the flight, x = 21.96, alpha)``; row: the station's
+        1-based position in the flight), one whose sum of squares alone overflows
+        by its name and that.
+        Empty when every flight evaluates."""
         observed = self.observed(theta)
-        return [f.name for f, o in zip(self.flights, observed) if not np.all(np.isfinite(o))]
-
-
-def _number(value, name) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"guess {name!r}: {value!r} is not a number") from None
-    if not np.isfinite(value):
-        raise ParameterError(f"guess {name!r}: {value!r} is not finite")
-    return value
+        failed = {}
+        for flight, o in zip(self.flights, observed):
+            if not np.all(np.isfinite(o)):
+                failed[flight.name] = flight.name
+        if len(failed) < len(self.flights):
+            with np.errstate(all="ignore"):
+                r, j = self.residuals_and_jacobian(theta)
+                shape = np.shape(self.data.mask)
+                r, j = r.reshape(shape), j.reshape(shape + (-1,))
+                for f, flight in enumerate(self.flights):
+                    if flight.name in failed:
+                        continue
+                    bad = ~np.isfinite(r[f]) | ~np.all(np.isfinite(j[f]), axis=-1)
+                    if bad.any():
+                        s, c = np.unravel_index(int(np.argmax(bad)), bad.shape)
+                        failed[flight.name] = (f"{flight.name} (row {s + 1} of the flight, x = {float(flight.x[s])!r}, "
+                                               f"{self.model.channel_names[c]})")
+                    elif not np.isfinite(np.sum(r[f] ** 2)):
+                        failed[flight.name] = f"{flight.name} (its sum of squares overflows)"
+        return [failed[f.name] for f in self.flights if f.name in failed]

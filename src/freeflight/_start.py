@@ -89,11 +89,29 @@ def extrapolate_to_origin(x, values, points=3):
     values = np.asarray(values, dtype=float)
     n = min(points, len(x))
     x, first = np.asarray(x, dtype=float)[:n], values[..., :n]
-    if n == 1 or x[0] == 0:
+    if n == 1 or x[0] == 0 or not (np.all(np.isfinite(x)) and np.all(np.isfinite(first))):
         intercept = first[..., 0]
     else:
-        intercept = np.polyfit(x, first.T, 1)[1]
+        # x scaled by a power of two near its largest value: the same intercept bit
+        # for bit (polyfit normalises its columns), and no squares of x that
+        # underflow (x ~ 1e-300) or overflow, which LAPACK reports on stderr.
+        u = np.ldexp(x, -int(np.frexp(np.max(np.abs(x)))[1]))
+        intercept = np.polyfit(u, first.T, 1)[1]
     return float(intercept) if intercept.ndim == 0 else np.array(intercept)
+
+
+def check_finite(*arrays) -> None:
+    """Raise `ValueError` when one of `arrays` holds a NaN or an infinity.
+
+    A starting-value heuristic calls it before each of numpy's LAPACK routines
+    (``lstsq``, ``svd``, ``qr``, ``solve``, ``eigvals``): on such input LAPACK prints
+    ``On entry to DLASCL parameter number 4 had an illegal value`` to stderr before
+    numpy raises, which no ``except`` takes back. The heuristics treat the
+    `ValueError` as "no estimate" (absurd data, e.g. stations 1e-300 apart, whose
+    splines overflow)."""
+    for array in arrays:
+        if not np.all(np.isfinite(array)):
+            raise ValueError("non-finite values where a starting-value estimate needs numbers")
 
 
 def default_start(model, flights, fixed):
@@ -278,6 +296,7 @@ def matrix_pencil(x, signal, order):
     n = len(signal)
     pencil = max(order, n // 3)
     hankel = np.array([signal[i: i + pencil + 1] for i in range(n - pencil)])
+    check_finite(hankel)
     _, _, vh = np.linalg.svd(hankel, full_matrices=False)
     v = vh[:order].T  # rows of vh span the windows (1, z, z^2, ...) of the modes
     z = np.linalg.eigvals(np.linalg.pinv(v[:-1]) @ v[1:])
@@ -286,5 +305,6 @@ def matrix_pencil(x, signal, order):
 
 def mode_amplitudes(x, signal, exponents):
     basis = np.exp(np.outer(x, exponents))
+    check_finite(basis, signal)
     amplitudes, *_ = np.linalg.lstsq(basis, signal, rcond=None)
     return amplitudes

@@ -85,9 +85,17 @@ def statistics(residuals, jacobian, n_observations) -> Statistics:
         return Statistics(ssr, n_observations, dof, sd, empty, empty[..., 0], empty[..., 0].astype(bool), empty,
                           empty[..., 0].astype(bool))
     with np.errstate(all="ignore"):
+        # A non-finite derivative determines nothing (0); a column whose sum of
+        # squares overflows is normalised by its largest entry first. Both keep
+        # numbers LAPACK can take (inf or NaN in its input prints to stderr and fails).
+        jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
         norms = np.linalg.norm(jacobian, axis=-2, keepdims=True)
+        if not np.all(np.isfinite(norms)):
+            peak = np.max(np.abs(jacobian), axis=-2, keepdims=True)
+            peak = np.where(peak > 0, peak, 1.0)
+            norms = np.where(np.isfinite(norms), norms, peak * np.linalg.norm(jacobian / peak, axis=-2, keepdims=True))
         norms = np.where(np.isfinite(norms) & (norms > 0), norms, 1.0)
-        _, singular, vt = np.linalg.svd(np.nan_to_num(jacobian / norms), full_matrices=False)
+        _, singular, vt = np.linalg.svd(jacobian / norms, full_matrices=False)
         keep = singular > RANK_TOLERANCE * singular[..., :1]
         inverse = np.einsum("...kp,...k,...kq->...pq", vt, np.where(keep, 1.0 / np.where(keep, singular, 1.0) ** 2, 0.0),
                             vt)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 import types
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import jax
@@ -20,8 +21,9 @@ from .. import _corrections
 from .. import _policy as policy
 from .. import _statistics
 from .._data import as_flights
-from .._errors import ParameterError
+from .._errors import FreeflightWarning, ParameterError
 from .._evaluate import Evaluation
+from .._problem import magnitude_problem
 from .._simulate import Integrator
 from .._cpu import one_blas_thread
 from .plan import _check_flights, _guess_table, _members, _plan, _stacked
@@ -109,9 +111,14 @@ def fit_batch(
       the first only if it converges. ``info["rescued"]`` counts them.
 
     **Returns:** a `BatchResult`. Flights that do not converge have NaN `values`
-    and their status says why; they never alter the other flights' results.
+    and their status says why; they never alter the other flights' results. A
+    flight holding a value of magnitude `freeflight._problem.LARGEST` (1e15) or more
+    (which `fit` refuses with a `DataError`) is not fitted: its status is
+    ``"refused"``, its `best` NaN, the reason (flight, row, column, limit) in
+    ``info["refused"]`` and in a `FreeflightWarning`.
 
-    Raises `DataError`/`ParameterError` for unusable input (naming the flight).
+    Raises `DataError`/`ParameterError` for unusable input (naming the flight), and
+    `ParameterError` when every unknown is fixed.
     """
     from .. import models
 
@@ -126,6 +133,11 @@ def fit_batch(
         raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
     plan = _plan(model, n, fix, free, integrator)
     _check_flights(plan, flights)
+    refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}
+    if refused:
+        shown = "; ".join(list(refused.values())[:3]) + (f"; ... ({len(refused)} in all)" if len(refused) > 3 else "")
+        warnings.warn(f"fit_batch: {len(refused)} flight(s) not fitted (status refused): {shown}",
+                      FreeflightWarning, stacklevel=3)
     guess_table = _guess_table(guess, plan, names)
     devices = tuple(devices or jax.devices())
     if jax.process_count() > 1:  # each process fits its own flights on its own devices
@@ -135,15 +147,18 @@ def fit_batch(
     n_knots = max([len(f.profile(p)[0]) for f in flights for p in model.profiles] or [2])
     stacked = _stacked(plan, flights, n_stations, n_knots)
     stations = [stacked.x[i].tobytes() for i in range(n)]
-    groups = _groups(stations, SHARED_AT_LEAST) if shared_steps is not False else [b""] * n
+    active = [i for i in range(n) if i not in refused]  # a refused flight joins no queue, shares no steps
+    groups = dict(zip(active, _groups([stations[i] for i in active], SHARED_AT_LEAST) if shared_steps is not False
+                      else [b""] * len(active)))
     starts = _Starts(plan, flights, guess_table)
-    outcomes: dict[int, object] = {}
+    outcomes: dict[int, object] = {i: _refused_outcome(i, stacked, len(plan.free_bases), int(max_iterations))
+                                   for i in refused}
     modes, calls = [], []
-    progressed = [0]
+    progressed = [len(refused)]
     if progress is not None:
-        progress(0, n)
-    for key in sorted(set(groups), key=lambda k: (k == b"", k)):
-        rows = [i for i in range(n) if groups[i] == key]
+        progress(len(refused), n)
+    for key in sorted(set(groups.values()), key=lambda k: (k == b"", k)):
+        rows = [i for i in active if groups[i] == key]
         shared = key != b"" or (shared_steps is not False and len({stations[i] for i in rows}) == 1)
         modes.append("shared-steps" if shared else "per-flight")
         slots = _slots(-(-len(rows) // len(devices)), chunk)
@@ -181,7 +196,18 @@ def fit_batch(
             starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
         progressed[0] += len(rows)
     return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
-                   solver, starts, len(calls))
+                   solver, starts, len(calls), refused)
+
+
+def _refused_outcome(ident: int, stacked, p: int, max_iterations: int) -> _corrections.Outcome:
+    """The outcome of a flight that is not fitted (a value beyond the magnitude
+    limit): ``"start-failed"`` at no start (NaN), shaped like a solved one's."""
+    m = int(np.prod(np.shape(stacked.mask)[1:]))
+    nan = np.full(p, np.nan)
+    return _corrections.Outcome(
+        ident=np.asarray(ident), theta=nan, start=nan, scale=np.ones(p), status=np.asarray(_corrections.START_FAILED),
+        steps=np.asarray(0), count=np.asarray(0), residuals=np.full(m, np.nan), jacobian=np.full((m, p), np.nan),
+        history_loss=np.full(max_iterations + 2, np.inf), history_y=np.zeros((max_iterations + 2, 0)))
 
 
 class _Starts:
@@ -259,7 +285,7 @@ class _Starts:
 
 
 def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts,
-            calls) -> BatchResult:
+            calls, refused: dict | None = None) -> BatchResult:
     """The `BatchResult` of every flight's final `Outcome` (statistics by
     `freeflight._statistics`, as a single fit's)."""
     n = len(names)
@@ -281,8 +307,10 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     values = np.where(converged[:, None], theta, np.nan)
     stderr = np.where(converged[:, None], stats.stderr, np.nan)
     covariance = np.where(converged[:, None, None], stats.covariance, np.nan)
-    names_of_status = [_corrections.STATUS[s] if f or s == _corrections.START_FAILED else "integration-failed"
-                       for s, f in zip(status, finite)]
+    refused = dict(refused or {})
+    names_of_status = ["refused" if i in refused else
+                       _corrections.STATUS[s] if f or s == _corrections.START_FAILED else "integration-failed"
+                       for i, (s, f) in enumerate(zip(status, finite))]
     return BatchResult(
         model=model,
         flights=tuple(names),
@@ -303,5 +331,6 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
             "seconds": seconds, "fits_per_second": n / seconds if seconds > 0 else float("nan"),
             "chunks": calls, "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
             "solver": solver, "rescued": len(starts.rescued), "vectorised_start": int(starts.vectorised.sum()),
+            "refused": tuple(refused.values()),
         }),
     )

@@ -13,6 +13,7 @@ from .._errors import DataError, ParameterError, UnitsWarning
 from .._model import Model
 from .._parameters import Layout, split_name
 from .._evaluate import Member
+from .._problem import check_free
 from .._simulate import FlightArrays, Integrator, stack_flights
 
 
@@ -38,6 +39,7 @@ def _plan(model, n_flights, fix, free, integrator) -> _Plan:
         if flight is not None:
             raise ParameterError(f"fix {name!r}: fit_batch fixes by base name; give an array of per-flight values")
     layout = Layout.build(model, (_TEMPLATE,), fix={k: 0.0 for k in fix}, free=free)
+    check_free(layout)  # as `Problem.build`: nothing to fit is an error, not N empty fits
     free_bases = tuple(layout.base[n] for n in layout.free)
     fixed_bases = tuple(layout.base[n] for n in layout.fixed)
     columns = []

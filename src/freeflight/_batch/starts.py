@@ -33,8 +33,8 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
     """``(candidates (len(rows), K, p), usable (len(rows),), counts (len(rows),))``
     for flights `rows` from the model's vectorised start (`Model.batch_start`), or
     None where it does not apply (no vectorised start, stations that differ). A
-    flight with a value missing or too large to integrate is not usable (its row is
-    NaN): it gets the single fit's start, per flight. Each flight's candidates that
+    flight with a value missing is not usable (its row is NaN): it gets the single
+    fit's start, per flight. Each flight's candidates that
     the heuristic marks unusable (a NaN value) come last, past its count, and are
     never evaluated.
 
@@ -52,8 +52,9 @@ def _batched_starts(plan: _Plan, flights, rows, guess: np.ndarray):
     if len(x) < 3 or not all(f.n_stations == len(x) and np.array_equal(f.x, x) for f in group):
         return None
     channels = {c: np.stack([f.columns[c] for f in group]) for c in model.channel_names}
-    with np.errstate(invalid="ignore"):
-        usable = np.all([np.all(np.isfinite(v) & (np.abs(v) < 1e100), axis=1) for v in channels.values()], axis=0)
+    # Every value measured (magnitudes beyond `LARGEST` never get here: `fit_batch`
+    # does not fit such a flight).
+    usable = np.all([np.all(np.isfinite(v), axis=1) for v in channels.values()], axis=0)
     if not usable.any():
         return None
     rows = np.asarray(rows)[usable]

@@ -31,7 +31,8 @@ import functools
 import numpy as np
 
 from .._model import Example, Model
-from .._start import carry_back, cumulative, damped_sinusoids, fair, measured, oscillation_estimate
+from .._start import (carry_back, check_finite, cumulative, damped_sinusoids, fair, measured,
+                      oscillation_estimate)
 
 
 def pitch_cubic(x, state, coef, inputs):
@@ -133,6 +134,7 @@ def _quasi_linear(model, per_flight, fixed, flights):
             values[linear] = fixed[linear]
         if spread and cubic not in fixed and linear not in fixed:
             design = np.stack([np.ones_like(amplitude2), weight * amplitude2], axis=1)
+            check_finite(design, target)  # LAPACK on non-finite input writes to stderr
             (values[linear], values[cubic]), *_ = np.linalg.lstsq(design, target, rcond=None)
         else:
             values.setdefault(cubic, fixed.get(cubic, 0.0))
@@ -179,7 +181,9 @@ def _eq_a2(model, flights, fixed, system=None):
         blocks.append((f, flight, x[0]))
     if not rows:
         return {}
-    solution, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    design, rhs = np.vstack(rows), np.concatenate(rhs)
+    check_finite(design, rhs)  # LAPACK on non-finite input writes to stderr
+    solution, *_ = np.linalg.lstsq(design, rhs, rcond=None)
     values = {c: fixed.get(c, 0.0) for c in coefficients}
     values.update(zip(free, solution[2 * len(flights):]))
     if not values["C3"] > 0:  # not oscillatory: no useful estimate
@@ -237,11 +241,16 @@ def _eq_a2_batch(model, x, alpha, columns, fixed):
     known = sum((fixed[c][:, None] * columns[c] for c in coefficients if c in fixed), np.zeros_like(alpha))
     design = np.concatenate([np.ones((b, len(x), 1)), np.broadcast_to((x - x[0])[None, :, None], (b, len(x), 1)),
                              np.stack([columns[c] for c in free], axis=2)], axis=2)
+    # A flight whose integrals or data are not finite (absurd data) gets a harmless
+    # stand-in system and no estimate: LAPACK on non-finite input writes to stderr.
+    finite = np.all(np.isfinite(design), axis=(1, 2)) & np.all(np.isfinite(alpha - known), axis=1)
+    design = np.where(finite[:, None, None], design, np.eye(len(x), design.shape[2]))
+    target = np.where(finite[:, None], alpha - known, 0.0)
     norms = np.linalg.norm(design, axis=1, keepdims=True)
     norms = np.where(norms > 0, norms, 1.0)
     q, rr = np.linalg.qr(design / norms)
     with np.errstate(all="ignore"):
-        rhs = np.einsum("bsk,bs->bk", q, alpha - known)
+        rhs = np.einsum("bsk,bs->bk", q, target)
         try:
             solution = np.linalg.solve(rr, rhs[..., None])[..., 0] / norms[:, 0, :]
         except np.linalg.LinAlgError:
@@ -250,7 +259,7 @@ def _eq_a2_batch(model, x, alpha, columns, fixed):
     for k, c in enumerate(free):
         values[c] = solution[:, 2 + k]
     a1, k = solution[:, 0], solution[:, 1]
-    usable = np.isfinite(solution).all(axis=1) & (values["C3"] > 0)
+    usable = finite & np.isfinite(solution).all(axis=1) & (values["C3"] > 0)
     da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
     state = carry_back(model, {c: values[c] for c in coefficients}, {"alpha": a1, "dalpha": da1}, float(x[0]))
     out = {c: np.where(usable, values[c], np.nan) for c in coefficients if c not in fixed}

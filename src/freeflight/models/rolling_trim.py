@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._model import Example, Model, scaled_coefficients
+from .._start import check_finite
 
 _DEG = 180.0 / np.pi
 
@@ -94,6 +95,7 @@ def rolling_trim_start(model, flights, fixed):
             gyro = ratio * p
             root = np.sqrt(gyro**2 + 4 * omega**2)
             basis = np.exp(1j * np.outer(x, [(gyro + root) / 2, (gyro - root) / 2, p]))
+            check_finite(basis)  # absurd stations (1e-300 apart) make the rates overflow
             amplitudes, *_ = np.linalg.lstsq(basis, nu, rcond=None)
             total += np.sum(np.abs(basis @ amplitudes - nu) ** 2)
             fits.append((name, ratio, np.array([(gyro + root) / 2, (gyro - root) / 2, p]), amplitudes))

@@ -75,7 +75,7 @@ def tricyclic_start(model, flights, fixed, density=None):
     Coefficients come from the flight with the most stations and are shared; the
     initial conditions of every flight come from its own modal fit.
     """
-    estimates = [_tricyclic_flight(flight) for flight in flights]
+    estimates = [_estimate(flight) for flight in flights]
     estimates = [e for e in estimates if e is not None]
     if not estimates:
         return {}
@@ -84,6 +84,15 @@ def tricyclic_start(model, flights, fixed, density=None):
     for e in estimates:
         start.update({f"{s}0[{e['flight']}]": e[s] for s in ("alpha", "dalpha", "beta", "dbeta")})
     return start
+
+
+def _estimate(flight):
+    """`_tricyclic_flight`, or None where its numbers fail (absurd data): one flight's
+    failure leaves the others' estimates."""
+    try:
+        return _tricyclic_flight(flight)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
 
 
 def _tricyclic_flight(flight):
