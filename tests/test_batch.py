@@ -308,7 +308,7 @@ def test_a_flight_of_absurd_values_fails_alone_among_many():
         result = ff.fit_batch("pitch-cubic", good[:20] + [absurd] + good[20:])
         alone = ff.fit_batch("pitch-cubic", good)
     record = result["absurd"]
-    assert not record.converged and record.status in ("start-failed", "diverged", "stalled", "non-finite")
+    assert not record.converged and record.status == "refused"  # beyond the magnitude limit: not fitted
     assert all(math.isnan(v) for v in record.values.values())
     others = [i for i, name in enumerate(result.flights) if name != "absurd"]
     assert result.converged[others].all()

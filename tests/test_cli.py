@@ -335,7 +335,7 @@ def test_diagnose_json_structure(gemini, capsys):
     assert status == 0, err
     data = json.loads(out_json.read_text())
     assert {"base", "findings", "final", "checks", "rule"} <= set(data)
-    assert set(data["base"]) == FIT_KEYS and set(data["final"]) == FIT_KEYS
+    assert set(data["base"]) == FIT_KEYS - {"non_finite"} and set(data["final"]) == FIT_KEYS - {"non_finite"}
     finding_keys = {"effect", "target", "parameters", "sd_before", "sd_after", "p_value", "delta_bic",
                     "holdout_gain", "cause", "accepted", "converged"}
     assert data["findings"] and all(finding_keys <= set(f) for f in data["findings"])

@@ -428,7 +428,7 @@ def test_write_leaves_no_temporary_files(tmp_path):
 
 def test_write_over_directory(tmp_path):
     (tmp_path / "out.csv").mkdir()
-    with pytest.raises(DataError, match=r"out\.csv: cannot write"):
+    with pytest.raises(DataError, match=r"out\.csv: is a folder"):
         write_flights(make_flight(), tmp_path / "out.csv", overwrite=True)
     assert os.listdir(tmp_path) == ["out.csv"]
 

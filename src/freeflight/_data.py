@@ -43,7 +43,6 @@ import io
 import math
 import os
 import pathlib
-import secrets
 import sys
 import types
 from collections.abc import Callable, Iterable, Mapping
@@ -51,6 +50,7 @@ from collections.abc import Callable, Iterable, Mapping
 import numpy as np
 
 from ._errors import DataError
+from ._io import check_output, write_text
 
 __all__ = ["Flight", "Flights", "read_flights", "write_flights", "as_flights"]
 
@@ -496,15 +496,6 @@ def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
     return Flights(_assemble(_parse_csv(_read_text(path), path, flight, x)), source=path)
 
 
-def _same_file(a: pathlib.Path, b: str | None) -> bool:
-    if b is None:
-        return False
-    try:
-        return os.path.samefile(a, b)
-    except OSError:  # one of them does not exist (any more)
-        return a.resolve() == pathlib.Path(b).resolve()
-
-
 def _cell(value: float) -> str:
     """The text of a value: ``repr`` round-trips every float exactly; NaN is empty."""
     return "" if math.isnan(value) else repr(float(value))
@@ -530,31 +521,17 @@ def write_flights(
     """
     if not isinstance(flights, Flights):
         flights = Flights([flights] if isinstance(flights, Flight) else flights)
-    target = pathlib.Path(path)
-    if _same_file(target, flights.source):
-        raise DataError(f"refusing to write over the input data file {flights.source}")
-    if target.exists() and not overwrite:
-        raise DataError(f"{path} exists; pass overwrite=True to replace it")
-    if not target.parent.is_dir():
-        raise DataError(f"{path}: directory {target.parent} does not exist")
+    label = "write_flights"
+    check_output(path, label=label, inputs=[flights.source], replace=overwrite)  # before the work
     names = list(dict.fromkeys(k for f in flights for k in f.columns))
-    tmp = target.parent / f".{target.name}.{secrets.token_hex(4)}.tmp"
-    try:
-        # os.open with 0o666 lets the umask decide permissions, as for a plain open().
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        with open(fd, "w", newline="", encoding="utf-8") as fh:
-            writer = csv.writer(fh, lineterminator="\n")
-            writer.writerow(["flight", "x", *names])
-            for f in flights:
-                cols = [f.columns.get(k, np.full(f.n_stations, np.nan)) for k in names]
-                for i in range(f.n_stations):
-                    writer.writerow([f.name, _cell(f.x[i]), *(_cell(c[i]) for c in cols)])
-        os.replace(tmp, target)
-    except OSError as exc:  # e.g. no permission, or the path is a directory
-        raise DataError(f"{path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        tmp.unlink(missing_ok=True)
-    return target
+    text = io.StringIO(newline="")
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(["flight", "x", *names])
+    for f in flights:
+        cols = [f.columns.get(k, np.full(f.n_stations, np.nan)) for k in names]
+        for i in range(f.n_stations):
+            writer.writerow([f.name, _cell(f.x[i]), *(_cell(c[i]) for c in cols)])
+    return write_text(path, text.getvalue(), label=label, inputs=[flights.source], replace=overwrite)
 
 
 def as_flights(obj) -> Flights:

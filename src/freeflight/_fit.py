@@ -133,12 +133,15 @@ def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, optio
 
 
 def _better(a: FitResult, b: FitResult) -> bool:
-    """Whether fit `a` beats fit `b`: converged before not; then a smaller sum of
-    squares by more than the integration resolves (`policy.RESOLUTION` standard
-    errors: ``RESOLUTION^2 sd^2``), so one minimum reached from two starts is a tie."""
+    """Whether fit `a` beats fit `b`: converged before not; else a distinct minimum
+    (some free unknown more than `policy.SAME_MINIMUM` of `a`'s standard errors
+    away) with a smaller sum of squares, by more than the integration resolves
+    (``RESOLUTION^2 sd^2``). Two starts that reach one minimum tie."""
     if a.converged != b.converged:
         return a.converged
-    return b.ssr - a.ssr > policy.RESOLUTION**2 * min(a.sd, b.sd) ** 2
+    stderr = np.array([np.nan if a.parameters[n].stderr is None else a.parameters[n].stderr for n in a.free])
+    apart = np.abs(a.free_values - b.free_values) > policy.SAME_MINIMUM * stderr  # NaN (undetermined): False
+    return bool(apart.any()) and b.ssr - a.ssr > policy.RESOLUTION**2 * min(a.sd, b.sd) ** 2
 
 
 def check_options(solver, max_iterations) -> None:

@@ -120,8 +120,9 @@ class Layout:
     ) -> "Layout":
         """Resolve the user's choices into a layout (raises `ParameterError`)."""
         flights = tuple(flights)
-        fix = dict(fix or {})
-        free = tuple(free)
+        fix = mapping_argument(fix, "fix")
+        free = names_argument(free, "free")
+        per_flight = names_argument(per_flight, "per_flight")
         probe = cls(model, flights, (), {}, np.zeros(0), np.zeros(0), {}, {})
         own = {c: set() for c in model.coefficients}  # coefficient -> flights with their own value
         for entry in per_flight:
@@ -179,7 +180,7 @@ class Layout:
             base, flight = split_name(given)
             targets = [n for n in ordered if base_of[n] == base and (flight is None or flight_of[n] == flight)]
             for name in targets:
-                fixed[name] = _finite(value, given)
+                fixed[name] = parameter_value(value, f"fix {given!r}")
         free_names = tuple(n for n in ordered if n not in fixed)
         fixed = {n: fixed[n] for n in ordered if n in fixed}
         position = {n: i for i, n in enumerate(free_names + tuple(fixed))}
@@ -188,11 +189,43 @@ class Layout:
         return cls(model, flights, free_names, fixed, slots[:, :n_coef], slots[:, n_coef:], base_of, flight_of)
 
 
-def _finite(value, name) -> float:
+def parameter_value(value, where: str) -> float:
+    """`value` as a finite float: a real number (not a bool), or text read as the data
+    files read numbers (ASCII digits, no ``_``); else `ParameterError` naming `where`."""
+    text = value.strip() if isinstance(value, str) else None
+    if isinstance(value, (bool, np.bool_)) or (text is not None and (not text.isascii() or "_" in text)):
+        raise ParameterError(f"{where}: {value!r} is not a number")
     try:
         value = float(value)
     except (TypeError, ValueError):
-        raise ParameterError(f"value of {name!r} is not a number: {value!r}") from None
+        raise ParameterError(f"{where}: {value!r} is not a number") from None
     if not np.isfinite(value):
-        raise ParameterError(f"value of {name!r} is not finite: {value!r}")
+        raise ParameterError(f"{where}: {value!r} is not finite")
     return value
+
+
+def mapping_argument(value, argument: str) -> dict:
+    """The ``fix``/``guess`` argument as a dict; `TypeError` unless it is None or a
+    mapping ``{name: value}``."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{argument} must be a mapping {{name: value}} such as {{'C3': 0.02}}, "
+                        f"not {type(value).__name__}")
+    return dict(value)
+
+
+def names_argument(value, argument: str) -> tuple[str, ...]:
+    """The ``per_flight``/``free`` argument as a tuple of names: one name (a str) or an
+    iterable of them; `TypeError` for anything else."""
+    if isinstance(value, str):
+        return (value,)
+    if value is None:
+        return ()
+    if not isinstance(value, Iterable) or isinstance(value, Mapping):
+        raise TypeError(f"{argument} must be a name or a list of names, not {type(value).__name__}")
+    names = tuple(value)
+    wrong = next((n for n in names if not isinstance(n, str)), None)
+    if wrong is not None:
+        raise TypeError(f"{argument} must hold names (str), not {type(wrong).__name__} {wrong!r}")
+    return names

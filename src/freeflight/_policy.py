@@ -49,6 +49,13 @@ NOISE_FLOOR = 1.0
 STALLED = 10
 RESOLUTION = 0.01
 
+#: Two fits of one problem from different starts (a user's guess, the data-based
+#: start) reached the same minimum when no free unknown differs by more than this
+#: many standard errors; then the guess is kept. Distinct minima lie tens apart
+#: (Gemini-like data from a poor guess: C3 28 standard errors off); one minimum
+#: reached twice differs by integration noise (exact tricyclic data: ~1).
+SAME_MINIMUM = 3.0
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 

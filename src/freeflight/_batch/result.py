@@ -28,6 +28,7 @@ _MESSAGES = {
     "stalled": "no trial step was accepted for many steps in a row; values are NaN, last iterate in `best`",
     "integration-failed": "the final point did not integrate; values are NaN",
     "start-failed": "the starting values do not integrate; give a better guess for this flight",
+    "refused": "not fitted: a value beyond the magnitude limit (see info['refused'])",
     "failed": "the solver failed; values are NaN",
 }
 

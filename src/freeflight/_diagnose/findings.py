@@ -160,8 +160,8 @@ class Diagnosis:
             f"## Diagnosis of `{base.model.name}` on {len(base.flights)} flight(s)",
             "",
             f"- base fit: sd {base.sd:.4g} ({base.status}), {base.n_free} unknowns, "
-            f"{base.n_observations} measured values, BIC {base.bic:.2f}",
-            f"- final fit: sd {final.sd:.4g} ({final.status}), {final.n_free} unknowns, BIC {final.bic:.2f}",
+            f"{base.n_observations} measured values, BIC {number(base.bic, 6)}",
+            f"- final fit: sd {final.sd:.4g} ({final.status}), {final.n_free} unknowns, BIC {number(final.bic, 6)}",
             f"- findings: {len(self.findings)}",
             "",
         ]
