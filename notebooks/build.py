@@ -78,12 +78,14 @@ flight
 ## Fit from a start at least 20% off
 
 Every one of the nine unknowns starts 25% away from the truth, alternately above and
-below. A base name such as `alpha0` in `guess` applies to every flight.
+below. A base name such as `alpha0` in `guess` applies to every flight. By default a guess
+is fitted beside the model's data-based start and the better fit is kept;
+`restart=False` makes the guess the only start, as in the paper.
 """),
     code('''
 everything = {**truth, **initial}
 guess = {name: value * (1.25 if i % 2 == 0 else 0.75) for i, (name, value) in enumerate(everything.items())}
-result = ff.fit("tricyclic", flights, guess=guess)
+result = ff.fit("tricyclic", flights, guess=guess, restart=False)  # from the guess alone, as the paper
 display(Markdown(result.summary()))
 '''),
     md("""

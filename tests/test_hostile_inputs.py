@@ -90,7 +90,7 @@ def test_a_poor_guess_loses_to_the_data_based_start(result):
         warnings.simplefilter("ignore")
         alone = ff.fit("pitch-cubic", flights, guess=POOR_GUESS, restart=False)
     assert alone.converged and alone.start == "guess" and alone.sd > 5  # the confident wrong answer
-    with pytest.warns(ff.StartWarning, match="worse minimum"):
+    with pytest.warns(ff.StartWarning, match="worse fit"):
         both = ff.fit("pitch-cubic", flights, guess=POOR_GUESS)
     assert both.converged and both.start == "data"
     assert both.sd == pytest.approx(result.sd, rel=1e-6)
@@ -331,3 +331,20 @@ def test_fuzz_api_arguments(result, name, value):
             ff.fit("pitch-cubic", result.flights, **{name: value})
     except (ff.FreeflightError, TypeError) as error:
         assert "\n" not in str(error)
+
+
+def test_fit_batch_also_treats_a_guess_as_a_candidate(result):
+    """Per flight as in `fit`: run585 from this guess converges to sd 14 deg alone;
+    beside the data-based start the batch keeps the right minimum."""
+    flights = result.flights
+    guess = {"alpha0[run585]": 8.47, "dalpha0[run585]": -0.598, "C3[run585]": 0.0421, "C1[run585]": -0.0036,
+             "C2[run585]": 0.0, "C4[run585]": 0.0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        alone = ff.fit("pitch-cubic", flights["run585"], guess=dict(C1=-0.0036, C2=0.0, C3=0.0421, C4=0.0,
+                                                                     alpha0=8.47, dalpha0=-0.598), restart=False)
+        batch = ff.fit_batch("pitch-cubic", flights, guess=guess, shared_steps=False)
+        unguessed = ff.fit_batch("pitch-cubic", flights, shared_steps=False)
+    assert alone.converged and alone.sd > 5
+    assert batch["run585"].converged and batch["run585"].sd == pytest.approx(unguessed["run585"].sd, rel=1e-4)
+    assert batch.info["rescued"] >= 1

@@ -16,7 +16,7 @@ def test_case1_linear_tricyclic_recovers_all_nine_unknowns(seed):
     0.104, 0.001 deg)."""
     flight = tricyclic_flight()
     guess = offset_guess({**TRICYCLIC, **TRICYCLIC_IC}, 0.2, flight="case1", seed=seed)  # 20-30% off
-    result = ff.fit("tricyclic", flight, guess=guess)
+    result = ff.fit("tricyclic", flight, guess=guess, restart=False)  # the corrections from the guess alone
     assert result.converged, result.message
     for name, value in {**TRICYCLIC, **{f"{k}[case1]": v for k, v in TRICYCLIC_IC.items()}}.items():
         assert result.parameters[name].value == pytest.approx(value, rel=RECOVERY), name

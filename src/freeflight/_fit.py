@@ -75,9 +75,12 @@ def fit(
     **Returns:** a `FitResult`. A fit that does not converge returns its best iterate
     with ``converged=False`` and the reason in ``status``/``message``.
 
-    Raises `DataError`/`ParameterError` for unusable input and `FitError` when the
-    starting values cannot be integrated (with a guess: neither the guess nor the
-    data-based start).
+    Raises `DataError`/`ParameterError` for unusable input (a value of magnitude 1e15
+    or more, an unknown name, every unknown fixed, a `max_iterations` above
+    `policy.LIMITS`), `TypeError` for an argument of the wrong type (`fix`/`guess`
+    not a mapping, `per_flight`/`free` not names), and `FitError` when the starting
+    values cannot be integrated (with a guess: neither the guess nor the data-based
+    start).
     """
     from . import models
 
@@ -126,22 +129,22 @@ def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, optio
     elif not fits["guess"].converged:
         why = f"it did not converge: {fits['guess'].status}"
     else:
-        why = f"it converged to a worse minimum, sd {fits['guess'].sd:.4g} against {best.sd:.4g}"
+        why = f"it converged to a worse fit, sd {fits['guess'].sd:.4g} against {best.sd:.4g}"
     note = f"the fit from the given guess lost to the fit from the data-based start ({why})"
     warnings.warn(note, StartWarning, stacklevel=3)
     return dataclasses.replace(best, message=f"{note}; {best.message}", warnings=(note, *best.warnings))
 
 
 def _better(a: FitResult, b: FitResult) -> bool:
-    """Whether fit `a` beats fit `b`: converged before not; else a distinct minimum
-    (some free unknown more than `policy.SAME_MINIMUM` of `a`'s standard errors
-    away) with a smaller sum of squares, by more than the integration resolves
-    (``RESOLUTION^2 sd^2``). Two starts that reach one minimum tie."""
+    """Whether fit `a` beats fit `b`: converged before not; both converged, a better
+    minimum (`policy.better_minimum`: a tie keeps `b`); neither, a smaller sum of
+    squares."""
     if a.converged != b.converged:
         return a.converged
-    stderr = np.array([np.nan if a.parameters[n].stderr is None else a.parameters[n].stderr for n in a.free])
-    apart = np.abs(a.free_values - b.free_values) > policy.SAME_MINIMUM * stderr  # NaN (undetermined): False
-    return bool(apart.any()) and b.ssr - a.ssr > policy.RESOLUTION**2 * min(a.sd, b.sd) ** 2
+    if not a.converged:
+        return a.ssr < b.ssr
+    stderr = [np.nan if a.parameters[n].stderr is None else a.parameters[n].stderr for n in a.free]
+    return policy.better_minimum(a.free_values, stderr, a.ssr, a.sd, b.free_values, b.ssr, b.sd)
 
 
 def check_options(solver, max_iterations) -> None:

@@ -56,6 +56,17 @@ RESOLUTION = 0.01
 #: reached twice differs by integration noise (exact tricyclic data: ~1).
 SAME_MINIMUM = 3.0
 
+
+def better_minimum(a_values, a_stderr, a_ssr: float, a_sd: float, b_values, b_ssr: float, b_sd: float) -> bool:
+    """Whether converged fit a is a better minimum than converged fit b of the same
+    problem (free values, a's standard errors, sums of squares, sds): some unknown
+    lies more than `SAME_MINIMUM` of a's standard errors away (NaN, undetermined:
+    never), and a's sum of squares is smaller by more than the integration resolves
+    (``RESOLUTION^2 sd^2``). Else they tie: one minimum reached from two starts."""
+    with np.errstate(invalid="ignore"):
+        apart = np.abs(np.asarray(a_values) - np.asarray(b_values)) > SAME_MINIMUM * np.asarray(a_stderr)
+    return bool(np.any(apart)) and b_ssr - a_ssr > RESOLUTION**2 * min(a_sd, b_sd) ** 2
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 

@@ -89,7 +89,10 @@ def fit_batch(
     - `free`: coefficients the model holds (``Model.held``) to fit instead.
     - `guess`: starting values: ``{base: number or per-flight array}``,
       ``{"name[flight]": number}``, or a DataFrame indexed by flight name with base
-      names as columns; a guess always overrides the data-based start.
+      names as columns. As in `fit`, a guess is a candidate: with `rescue`, each
+      guessed flight is also fitted from the single fit's data-based start, and that
+      fit replaces the guess's only if it is a better minimum
+      (`policy.better_minimum`); ``info["rescued"]`` counts the replacements.
     - `solver`: a solver of `freeflight._policy` (default ``"levenberg-marquardt"``;
       ``"auto"`` also retries the flights it did not converge with damped
       Gauss-Newton; ``"gauss-newton"`` is the paper's undamped corrections).
@@ -170,11 +173,12 @@ def fit_batch(
 
             def follow_up(ids, outcome):
                 """A rescue (the single fit's data-based start) for each flight whose
-                vectorised or guessed start did not converge, queued behind the rest."""
+                vectorised or guessed start did not converge, and for each guessed
+                flight (a guess is a candidate, as in `fit`), queued behind the rest."""
                 if not rescue:
                     return None
                 return starts.rescues([i for i, status in zip(ids, outcome.status)
-                                       if status != _corrections.CONVERGED])
+                                       if status != _corrections.CONVERGED or starts.is_guessed(i)])
 
             def report(done, total, base=progressed[0]):
                 if progress is not None:
@@ -185,8 +189,8 @@ def fit_batch(
                                        follow_up=follow_up, progress=report, calls=calls)
             for ident, outcome in sorted(results.items()):
                 flight = starts.flight_of(ident)
-                if ident != flight and outcome.status != _corrections.CONVERGED:
-                    continue  # a rescue replaces the first fit only if it converges
+                if ident != flight and not _rescue_is_better(outcome, outcomes.get(flight), stacked, flight):
+                    continue  # a rescue replaces the first fit only if it converges, to a better minimum
                 if ident != flight:
                     starts.rescued.add(flight)
                 outcomes[flight] = outcome
@@ -197,6 +201,20 @@ def fit_batch(
         progressed[0] += len(rows)
     return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
                    solver, starts, len(calls), refused)
+
+
+def _rescue_is_better(rescue, first, stacked, flight: int) -> bool:
+    """Whether a rescue's `Outcome` replaces the flight's first one: it converged,
+    and the first did not or reached a worse minimum (`policy.better_minimum`, the
+    rule `fit` keeps a guess by)."""
+    if rescue.status != _corrections.CONVERGED:
+        return False
+    if first is None or first.status != _corrections.CONVERGED:
+        return True
+    n = int(np.asarray(stacked.mask[flight]).sum())
+    fits = [_statistics.statistics(np.asarray(o.residuals), np.asarray(o.jacobian), n) for o in (rescue, first)]
+    return policy.better_minimum(np.asarray(rescue.theta), fits[0].stderr, float(fits[0].ssr), float(fits[0].sd),
+                                 np.asarray(first.theta), float(fits[1].ssr), float(fits[1].sd))
 
 
 def _refused_outcome(ident: int, stacked, p: int, max_iterations: int) -> _corrections.Outcome:
@@ -267,6 +285,10 @@ class _Starts:
     def _single(self, flight, unguessed=False):
         guess = np.full(self.guess.shape[1], np.nan) if unguessed else self.guess[flight]
         return _single_candidates(self.plan, self.flights[flight], self.plan.fixed_values[flight], guess)
+
+    def is_guessed(self, member: int) -> bool:
+        """Whether `member` is a flight's first fit, from the user's guess."""
+        return member < self.n and bool(self.guessed[member])
 
     def rescues(self, flights):
         """New member ids rescuing `flights` (those worth it: a vectorised start or a
