@@ -143,9 +143,12 @@ SHARDED = pitch_flights(count=128, seed=5)
 
 def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
     """A fresh process with two CPU devices (`use_cpu_cores`, before JAX starts),
-    each running a queue of 64 flights side by side, gives what one device gives:
-    the same statuses, values equal to within the integration's noise (`AGREE`: a
-    flight's company in the slots, which shares its step sequence, differs)."""
+    each running a queue of 64 flights side by side, gives what one device gives
+    (in the same process): the same statuses, values equal to within the
+    integration's noise (`AGREE`: a flight's company in the slots, which shares its
+    step sequence, differs). Three calls in a row: batched LAPACK factorisations on
+    both devices at once deadlocked on the second or third (`policy.per_member`
+    makes one call per member, as a jaxpr test in this file checks)."""
     data = tmp_path / "flights.csv"
     ff.write_flights(ff.Flights(SHARDED), data)
     script = textwrap.dedent(f"""
@@ -155,32 +158,29 @@ def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
         import jax
         warnings.simplefilter("ignore")
         assert len(jax.devices()) == 2, jax.devices()
-        result = ff.fit_batch("pitch-cubic", ff.read_flights({str(data)!r}), chunk_size=64, rescue=False)
-        # Gauss-Newton's SVDs on both devices at once (batched, they deadlocked on
-        # the second or third call): `policy.MinimumNorm` makes one per member.
-        few = ff.read_flights({str(data)!r})[:64]
-        svd = [int(ff.fit_batch("pitch-cubic", few, chunk_size=32, rescue=False,
-                                solver="damped-gauss-newton").converged.sum()) for _ in range(3)]
-        print(json.dumps({{"values": result.best.tolist(), "status": list(result.status),
-                          "devices": result.info["devices"], "svd": svd}}))
+        flights = ff.read_flights({str(data)!r})
+        runs = [ff.fit_batch("pitch-cubic", flights, chunk_size=64, rescue=False) for _ in range(3)]
+        one = ff.fit_batch("pitch-cubic", flights, chunk_size=64, rescue=False, devices=jax.devices()[:1])
+        print(json.dumps({{"values": runs[0].best.tolist(), "status": list(runs[0].status),
+                          "devices": runs[0].info["devices"], "repeat": [list(r.status) for r in runs],
+                          "one": {{"values": one.values.tolist(), "stderr": one.stderr.tolist(),
+                                  "status": list(one.status), "devices": one.info["devices"]}}}}))
     """)
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("XLA_FLAGS", None)
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
-    assert out["devices"] == 2
-    assert out["svd"][0] > 0.95 * 64 and len(set(out["svd"])) == 1
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        one = ff.fit_batch("pitch-cubic", SHARDED, chunk_size=64, rescue=False)
-    assert out["status"] == list(one.status)
-    assert one.converged.mean() > 0.95
-    ok = one.converged
+    assert out["devices"] == 2 and out["one"]["devices"] == 1
+    assert all(status == out["status"] for status in out["repeat"])
+    one = {k: np.array(v, dtype=float) for k, v in out["one"].items() if k in ("values", "stderr")}
+    assert out["status"] == out["one"]["status"]
+    ok = np.array([s == "converged" for s in out["one"]["status"]])
+    assert ok.mean() > 0.95
     # A member that stalls at the integration's resolution is converged within
     # `policy.RESOLUTION` standard errors of its minimum, in either company.
     within = 2 * policy.RESOLUTION
-    assert np.all(np.abs(np.array(out["values"])[ok] - one.values[ok]) <= within * one.stderr[ok])
+    assert np.all(np.abs(np.array(out["values"])[ok] - one["values"][ok]) <= within * one["stderr"][ok])
 
 
 LAPACK = re.compile(r"^\s*(?P<out>[^=\n]*) = (svd|qr|geqrf|householder_product|cholesky|lu|eigh|triangular_solve)[\[ ]",
