@@ -117,13 +117,16 @@ def main(argv=None):
         # `fit` with the default solver is timed before and after the peers, and its
         # row is the median of both (the machine is shared: its speed drifts over
         # the minutes a case takes).
+        # restart=False (rescue=False for the batch): the corrections from this start
+        # alone, as SciPy and lmfit get it; by default a guess is also fitted from the
+        # data-based start beside it (issue 17), which costs a second solve.
         guess = free_part(start, fix)
         headline = {}
         for solver in ("auto", "levenberg-marquardt"):
             began = time.perf_counter()
-            ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver)
+            ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver, restart=False)
             first = time.perf_counter() - began
-            result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver),
+            result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix, solver=solver, restart=False),
                                             args.repeats)
             wall = statistics.median(walls)
             if solver == "auto":
@@ -140,9 +143,9 @@ def main(argv=None):
         base_guess = {k.split("[")[0]: v for k, v in guess.items()}
         base_fix = {k.split("[")[0]: v for k, v in (fix or {}).items()}
         began = time.perf_counter()
-        ff.fit_batch(MODEL, [flight], guess=base_guess, fix=base_fix)
+        ff.fit_batch(MODEL, [flight], guess=base_guess, fix=base_fix, rescue=False)
         first = time.perf_counter() - began
-        batch, wall, cpu = C.timed(lambda: ff.fit_batch(MODEL, [flight], guess=base_guess, fix=base_fix),
+        batch, wall, cpu = C.timed(lambda: ff.fit_batch(MODEL, [flight], guess=base_guess, fix=base_fix, rescue=False),
                                    args.repeats)
         values = {**dict(zip(batch.free, batch.best[0])), **{k: float(v[0]) for k, v in batch.fixed.items()}}
         record("freeflight fit_batch (N = 1)", unknowns, label, values, float(batch.sd[0]), wall, cpu,
@@ -155,7 +158,7 @@ def main(argv=None):
         out, wall, cpu = C.timed(lambda: peers.lmfit_fit([flight], start, known_ic), slow_repeats)
         record("lmfit leastsq", unknowns, label, out["values"], out["sd"], wall, cpu, 0.0, exact,
                f"finite differences, {out['evaluations']} residual evaluations, success={out['converged']}")
-        result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix), args.repeats)
+        result, walls, cpus = C.sampled(lambda: ff.fit(MODEL, flight, guess=guess, fix=fix, restart=False), args.repeats)
         walls, cpus = headline["walls"] + walls, headline["cpus"] + cpus
         record("freeflight fit (auto)", unknowns, label, freeflight_values(result, flight), result.sd,
                statistics.median(walls), statistics.median(cpus), headline["compile_s"], exact,

@@ -48,9 +48,9 @@ def main(argv=None):
 
     for label, guess in (("freeflight fit (same start)", start), ("freeflight fit (its own start)", None)):
         began = time.perf_counter()
-        ff.fit(MODEL, flights, guess=guess)
+        ff.fit(MODEL, flights, guess=guess, restart=False)  # the corrections from this start alone, as the peers
         first = time.perf_counter() - began
-        result, wall, cpu = C.timed(lambda: ff.fit(MODEL, flights, guess=guess), args.repeats)
+        result, wall, cpu = C.timed(lambda: ff.fit(MODEL, flights, guess=guess, restart=False), args.repeats)
         record(label, result.values, result.sd, wall, cpu, max(first - wall, 0.0),
                f"{result.solver}, {result.iterations} iterations")
     problem = ff.Problem.build(ff.models.get(MODEL), flights)

@@ -19,12 +19,14 @@ as in the measurements quoted in the issue.
 Two rates per variant:
 
 - "as given": the corrections from the random start alone (the paper's claim);
-- "with restart": what `freeflight.fit(guess=start)` does (``restart=True``): a
-  start that does not integrate or does not converge is redone from the data-based
-  start (Eq. A2 and the frequency estimates), with the same Jacobian and solver.
-  Every such restart starts from the same point, so it is run once per variant.
-  A start that converges elsewhere (a local minimum, or a biased finite-difference
-  stationary point) is not restarted: it counts as a failure in both columns.
+- "with restart": what `freeflight.fit(guess=start)` does (``restart=True``): the
+  data-based start (Eq. A2 and the frequency estimates) is fitted beside the guess,
+  with the same Jacobian and solver, and the better fit is kept (`policy.better_minimum`):
+  a start that does not integrate, does not converge, or converges elsewhere (a
+  local minimum, a biased finite-difference stationary point) succeeds when the fit
+  from the data-based start reaches the minimum. That start is the same point for
+  every random start, so it is run once per variant. (Before issue 17 a start that
+  converged elsewhere was kept; the tables measured then count it as a failure.)
 
 Usage: ``python benchmarks/b4_robustness.py [--starts 200] [--rtol 1e-6] [--quick]``
 """
@@ -139,8 +141,9 @@ def main(argv=None):
                     seconds = time.perf_counter() - began
                     converged, reached = success(out)
                     _, restart_reaches = success(solve(problem, jacobian, name, data_start, args.max_iterations))
-                    restarted = ~converged  # what fit(guess=start) redoes from the data-based start
-                    with_restart = reached | (restarted & bool(restart_reaches[0]))
+                    # fit(guess=start) also fits the data-based start and keeps the better:
+                    # a fit that reaches the minimum beats one that converged elsewhere
+                    with_restart = reached | bool(restart_reaches[0])
                     statuses = {_corrections.STATUS[k]: int(np.sum(out["status"] == k))
                                 for k in range(len(_corrections.STATUS))}
                     elsewhere = converged & ~reached

@@ -75,7 +75,7 @@ def check_output(path, *, label: str, inputs=(), replace: bool = False, how: str
                  folder: bool = False) -> pathlib.Path:
     """Check that `path` can be written, before any work; return it as a `Path`.
 
-    **Arguments:** `label` names the output in messages (``"--json out.json"``,
+    **Arguments:** `label` names the output in messages, before the path (``"--json"``,
     ``"to_json"``); `inputs`: data files that must survive; `replace`: allow replacing
     an existing output; `how`: what the user passes to allow it (``"--force"``);
     `folder`: the output is a folder (a report), else a file.
