@@ -21,9 +21,9 @@ from freeflight.cli import ProgressBar, load_model, main
 from freeflight.data import bundled
 
 FIT_KEYS = {"model", "converged", "status", "message", "solver", "start", "iterations", "sd", "sd_per_flight",
-            "sd_per_channel", "history", "n_observations", "parameters", "correlation", "warnings",
-            "non_finite"}
-PARAMETER_KEYS = {"value", "stderr", "fixed", "determined"}
+            "sd_per_channel", "history", "n_observations", "n_free", "ssr", "aic", "bic", "parameters",
+            "start_values", "correlation", "warnings", "provenance", "non_finite"}
+PARAMETER_KEYS = {"value", "stderr", "fixed", "determined", "unit"}
 
 
 @pytest.fixture
@@ -272,7 +272,7 @@ def test_user_model_from_a_python_file(decay, capsys):
                             "--guess", "k=1e-3"], capsys)
     assert status == 0, err
     assert "## Fit of `decay`" in out and "sd (g)" in err
-    assert "| a0[bottle] | 100 | | | fixed |" in out
+    assert "| a0[bottle] | 100 | | | g | fixed |" in out
     result_line = next(line for line in out.splitlines() if line.startswith("| k |"))
     assert float(result_line.split("|")[2]) == pytest.approx(2e-3, rel=1e-6)
     assert load_model(str(model_file)).name == "decay"  # a file with one model needs no :NAME

@@ -289,7 +289,7 @@ def test_flight_names_with_option_syntax_are_addressable_and_escaped(tmp_path, c
     data.write_text(bundled("gemini.csv").read_text().replace("run582", "run=1").replace("run584", "a|b"))
     status, out, err = run(["fit", data, "--model", "pitch-cubic", "--fix", "alpha0[run=1]=6.4", "--quiet"], capsys)
     assert status == 0, err
-    assert "| alpha0[run=1] | 6.4 | | | fixed |" in out
+    assert "| alpha0[run=1] | 6.4 | | | deg | fixed |" in out
     assert r"| alpha0[a\|b] |" in out and "| alpha0[a|b] |" not in out
 
 

@@ -218,6 +218,9 @@ class CoefficientTable:
         return {n: self.get(n, flight).value for n in self.names
                 if any(r.name == n and r.flight in (None, flight) for r in self.rows)}
 
+    def _repr_markdown_(self) -> str:  # Jupyter shows the table
+        return self.summary()
+
     def summary(self) -> str:
         """A Markdown table: coefficient, flight, value ± standard error, unit, meaning."""
         lines = [f"## Aerodynamic coefficients of `{self.model}` (convention {self.convention})", "",

@@ -39,6 +39,7 @@ from __future__ import annotations
 import collections.abc
 import csv
 import dataclasses
+import hashlib
 import io
 import math
 import os
@@ -231,11 +232,15 @@ class Flights(collections.abc.Sequence):
     - `flights`: the flights, at least one.
     - `source`: the file they were read from, if any; `write_flights` never writes
       over it. Flights derived with `select`, `without`, `map` or slicing keep it.
+    - `sha256`: the SHA-256 of that file's bytes as read (`read_flights` sets it), for
+      the provenance of results; kept with `source`.
     """
 
-    def __init__(self, flights: Iterable[Flight], source: str | os.PathLike | None = None):
+    def __init__(self, flights: Iterable[Flight], source: str | os.PathLike | None = None,
+                 sha256: str | None = None):
         self._flights = tuple(flights)
         self._source = None if source is None else os.fspath(source)
+        self._sha256 = sha256 if self._source is not None else None
         for i, flight in enumerate(self._flights):
             if not isinstance(flight, Flight):
                 raise DataError(f"item {i} is not a Flight but {type(flight).__name__}")
@@ -256,6 +261,11 @@ class Flights(collections.abc.Sequence):
         """The path the flights were read from, or None."""
         return self._source
 
+    @property
+    def sha256(self) -> str | None:
+        """The SHA-256 (hex) of the file the flights were read from, as read, or None."""
+        return self._sha256
+
     def __len__(self) -> int:
         return len(self._flights)
 
@@ -272,30 +282,31 @@ class Flights(collections.abc.Sequence):
             except KeyError:
                 raise DataError(f"no flight {key!r}; flights: {', '.join(self.names)}") from None
         if isinstance(key, slice):
-            return Flights(self._flights[key], self._source)
+            return Flights(self._flights[key], self._source, self._sha256)
         return self._flights[key]
 
     def select(self, names: Iterable[str]) -> Flights:
         """The flights called `names`, in that order; DataError on an unknown name."""
         names = [names] if isinstance(names, str) else list(names)
-        return Flights([self[n] for n in names], self._source)
+        return Flights([self[n] for n in names], self._source, self._sha256)
 
     def without(self, name: str) -> Flights:
         """All flights but `name`; DataError when there is no such flight."""
         self[name]
-        return Flights([f for f in self._flights if f.name != name], self._source)
+        return Flights([f for f in self._flights if f.name != name], self._source, self._sha256)
 
     def map(self, fn: Callable[[Flight], Flight]) -> Flights:
         """The flights with `fn` applied to each."""
-        return Flights([fn(f) for f in self._flights], self._source)
+        return Flights([fn(f) for f in self._flights], self._source, self._sha256)
 
     def __repr__(self) -> str:
         where = f", from {self._source}" if self._source else ""
         return f"Flights({len(self)} flight{'s' * (len(self) > 1)}: {', '.join(self.names)}{where})"
 
 
-def _read_text(path: str) -> str:
-    """The decoded text of the file, or DataError on an unreadable/binary/empty one."""
+def _read_text(path: str) -> tuple[str, str]:
+    """The decoded text of the file and the SHA-256 of its bytes, or DataError on an
+    unreadable/binary/empty one."""
     try:
         raw = pathlib.Path(path).read_bytes()
     except FileNotFoundError:
@@ -310,7 +321,7 @@ def _read_text(path: str) -> str:
         raise DataError(f"{path}: not a text CSV file") from None
     if not text.strip():
         raise DataError(f"{path}: file is empty")
-    return text
+    return text, hashlib.sha256(raw).hexdigest()
 
 
 def _roles(flight, x) -> tuple[str, str]:
@@ -493,7 +504,8 @@ def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
     path = os.fspath(source)
     if not isinstance(path, str):
         raise DataError(f"read_flights: cannot read a {type(path).__name__} path; pass a str or pathlib.Path")
-    return Flights(_assemble(_parse_csv(_read_text(path), path, flight, x)), source=path)
+    text, digest = _read_text(path)
+    return Flights(_assemble(_parse_csv(text, path, flight, x)), source=path, sha256=digest)
 
 
 def _cell(value: float) -> str:

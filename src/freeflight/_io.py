@@ -220,3 +220,27 @@ def to_json(payload: dict, path=None, *, indent: int | None = 2, overwrite: bool
     if path is not None:
         write_text(path, text + "\n", label="to_json", inputs=inputs, replace=overwrite)
     return text
+
+
+def provenance(flights=None) -> dict:
+    """Where a result came from, for its JSON: the input file and the SHA-256 of its
+    bytes as read (None when the flights were not read from a file), and the
+    versions of freeflight and of the libraries that computed it."""
+    import platform
+    from importlib import metadata
+
+    import freeflight
+
+    def version(package):
+        try:
+            return metadata.version(package)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "input": getattr(flights, "source", None),
+        "input_sha256": getattr(flights, "sha256", None),
+        "freeflight": freeflight.__version__,
+        **{name: version(name) for name in ("jax", "jaxlib", "diffrax", "optimistix", "numpy")},
+        "python": platform.python_version(),
+    }

@@ -27,6 +27,7 @@ import numpy as np
 from . import _statistics
 from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning
+from ._io import provenance
 from ._text import cell, number
 
 # Pairs correlated above this, with a relative error above `POOR_RELATIVE_ERROR`,
@@ -49,7 +50,8 @@ class Parameter:
     """One resolved parameter of a fit.
 
     ``stderr`` is None for a fixed parameter and for one the data cannot determine
-    (``determined=False``).
+    (``determined=False``); ``unit`` is the model's unit of it (``Model.units``, in
+    the length unit L of the data), empty where the model gives none.
     """
 
     name: str
@@ -59,6 +61,7 @@ class Parameter:
     base: str
     flight: str | None
     determined: bool = True
+    unit: str = ""
 
     @property
     def relative_error(self) -> float | None:
@@ -87,7 +90,8 @@ class FitResult:
     solution), `fitted` and `residuals` (``{flight: {channel: array at the
     stations}}``, NaN where not measured), `warnings`, `start` (where the corrections
     started: ``"data"``, the model's data-based starting values, or ``"guess"``, the
-    user's guess with data-based values for what it does not name).
+    user's guess with data-based values for what it does not name), `start_values`
+    (``{free name: value}`` the corrections started from).
     """
 
     problem: object
@@ -111,6 +115,7 @@ class FitResult:
     jacobian: np.ndarray
     steps: int = 0
     start: str = "data"
+    start_values: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     # -- derived -----------------------------------------------------------------------
 
@@ -222,18 +227,20 @@ class FitResult:
             f"- SSR {number(self.ssr, 6)}, AIC {number(self.aic, 6)}, BIC {number(self.bic, 6)}"
             + (" (undefined: the fit is exact, zero sum of squares)" if self.ssr == 0 else ""),
             "",
-            "| parameter | value | std. error | relative | |",
-            "|---|---|---|---|---|",
+            "| parameter | value | std. error | relative | unit (L: unit of x) | |",
+            "|---|---|---|---|---|---|",
         ]
         for p in self.parameters.values():
+            unit = cell(p.unit)
             if p.fixed:
-                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | | | fixed |")
+                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | | | {unit} | fixed |")
             elif not p.determined:
-                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | undetermined | | not determined by the data |")
+                lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | undetermined | | {unit} | "
+                             "not determined by the data |")
             else:
                 rel = p.relative_error
                 lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | {number(p.stderr, 3)} | "
-                             f"{'' if rel is None else number(100 * rel, 3) + '%'} | |")
+                             f"{'' if rel is None else number(100 * rel, 3) + '%'} | {unit} | |")
         pairs = self.correlated_pairs(correlation_threshold)
         if pairs:
             lines += ["", f"Correlations above {correlation_threshold}:", ""]
@@ -244,6 +251,13 @@ class FitResult:
 
     def __str__(self) -> str:
         return self.summary()
+
+    def _repr_markdown_(self) -> str:  # Jupyter shows the summary, not the record
+        return self.summary()
+
+    def __repr__(self) -> str:
+        return (f"FitResult({self.model.name!r}, {len(self.flights)} flight(s), {self.status}, "
+                f"sd {number(self.sd, 4)}, {self.n_free} free unknowns)")
 
     def correlated_pairs(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         corr = self.correlation
@@ -270,15 +284,22 @@ class FitResult:
             "sd_per_channel": dict(self.sd_per_channel),
             "history": list(self.sd_history),
             "n_observations": self.n_observations,
+            "n_free": self.n_free,
+            "ssr": self.ssr,
+            "aic": float(self.aic),
+            "bic": float(self.bic),
             "parameters": {
-                n: {"value": p.value, "stderr": p.stderr, "fixed": p.fixed, "determined": p.determined}
+                n: {"value": p.value, "stderr": p.stderr, "fixed": p.fixed, "determined": p.determined,
+                    "unit": p.unit}
                 for n, p in self.parameters.items()
             },
+            "start_values": dict(self.start_values),
             "correlation": {
                 a: {b: (float(corr[i, j]) if np.isfinite(corr[i, j]) else None) for j, b in enumerate(self.free)}
                 for i, a in enumerate(self.free)
             },
             "warnings": list(self.warnings),
+            "provenance": provenance(self.flights),
         }
 
     def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
@@ -293,12 +314,12 @@ class FitResult:
 
     def to_dataframe(self):
         """A pandas DataFrame: one row per parameter (value, stderr, relative, fixed,
-        base, flight, determined)."""
+        base, flight, determined, unit)."""
         import pandas as pd
 
         rows = [
             {"name": p.name, "value": p.value, "stderr": p.stderr, "relative_error": p.relative_error,
-             "fixed": p.fixed, "base": p.base, "flight": p.flight, "determined": p.determined}
+             "fixed": p.fixed, "base": p.base, "flight": p.flight, "determined": p.determined, "unit": p.unit}
             for p in self.parameters.values()
         ]
         return pd.DataFrame(rows).set_index("name")
@@ -345,9 +366,11 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
             i = free_index[name]
             determined = name not in undetermined
             parameters[name] = Parameter(name, float(theta[i]), float(stats.stderr[i]) if determined else None,
-                                         False, layout.base[name], layout.flight[name], determined)
+                                         False, layout.base[name], layout.flight[name], determined,
+                                         problem.model.units.get(layout.base[name], ""))
         else:
-            parameters[name] = Parameter(name, layout.fixed[name], None, True, layout.base[name], layout.flight[name])
+            parameters[name] = Parameter(name, layout.fixed[name], None, True, layout.base[name], layout.flight[name],
+                                         unit=problem.model.units.get(layout.base[name], ""))
     fitted, resid, per_flight, per_channel = _per_flight(problem, residuals)
     messages += _poorly_determined(parameters, covariance, layout.free, undetermined)
     for message in messages:
@@ -375,6 +398,8 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
         warnings=tuple(messages),
         jacobian=_readonly(jacobian),
         steps=int(outcome.steps),
+        start_values=types.MappingProxyType(dict(zip(layout.free, map(float, np.asarray(outcome.start)))))
+        if np.all(np.isfinite(np.asarray(outcome.start, dtype=float))) else types.MappingProxyType({}),
     )
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Model
+from .._io import provenance
 from .._text import number
 
 #: What each status (`solver.STATUS`) means for the user.
@@ -194,7 +195,13 @@ class BatchResult:
             })
         info = {k: v for k, v in self.info.items() if isinstance(v, (int, float, str, bool, list, tuple))}
         return {"model": self.model.name, "free": list(self.free), "n_flights": len(self),
-                "n_converged": self.n_converged, "info": info, "flights": flights}
+                "n_converged": self.n_converged, "info": info, "flights": flights, "provenance": provenance()}
+
+    def _repr_markdown_(self) -> str:  # Jupyter shows the summary, not the record
+        return self.summary()
+
+    def __repr__(self) -> str:
+        return f"BatchResult({self.model.name!r}, {len(self)} flights, {self.n_converged} converged)"
 
     def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
         """`to_dict` as strict JSON text (`freeflight._io.dumps`: non-finite numbers are

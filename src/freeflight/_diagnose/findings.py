@@ -16,6 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .._io import provenance
 from .._text import cell, number
 
 
@@ -201,7 +202,15 @@ class Diagnosis:
             "candidates": [[f.to_dict() for f in tried] for tried in self.candidates],
             "alpha": self.alpha,
             "notes": list(self.notes),
+            "provenance": provenance(self.base.flights),
         })
+
+    def _repr_markdown_(self) -> str:  # Jupyter shows the summary, not the record
+        return self.summary()
+
+    def __repr__(self) -> str:
+        return (f"Diagnosis({self.base.model.name!r}, {len(self.findings)} finding(s), base sd "
+                f"{number(self.base.sd)}, final sd {number(self.final.sd)})")
 
     def to_json(self, path=None, *, indent: int = 2, overwrite: bool = False) -> str:
         """The diagnosis as strict JSON text (`freeflight._io.dumps`: non-finite numbers are
