@@ -48,3 +48,23 @@ def test_notebooks_show_the_summary_not_the_record(result):
     assert result._repr_markdown_() == result.summary()
     assert len(repr(result)) < 120 and "converged" in repr(result)
     assert ff.Flights(list(result.flights)).sha256 is None
+
+
+def test_the_cli_gives_the_coefficient_table_with_reference(tmp_path, capsys):
+    from freeflight.cli import main
+
+    data = tmp_path / "gemini.csv"
+    shutil.copy(bundled("gemini.csv"), data)
+    out, report = tmp_path / "fit.json", tmp_path / "report"
+    reference = ["--reference", "rho=0.0023769", "S=0.785", "d=1.0", "Iy=0.5"]
+    status = main(["fit", str(data), "--model", "pitch-cubic", *reference, "--json", str(out), "--report", str(report),
+                   "--quiet"])
+    text = capsys.readouterr().out
+    assert status == 0 and "| Cm_alpha | all |" in text
+    rows = json.loads(out.read_text())["coefficients"]["coefficients"]
+    assert {r["name"] for r in rows} >= {"Cm_alpha", "Cmq+Cm_alpha_dot"}
+    assert "| Cm_alpha | all |" in (report / "report.md").read_text()
+    assert json.loads((report / "fit.json").read_text())["coefficients"]["coefficients"] == rows
+    status = main(["fit", str(data), "--model", "pitch-cubic", "--reference", "rho=1", "bogus=2", "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 2 and "unknown bogus" in err and "missing S, d, Iy" in err

@@ -315,7 +315,7 @@ def _source_of(fit):
 
 
 def write_report(subject, directory, *, force: bool = False, source=None, length_unit: str = "ft",
-                 command: str | None = None) -> pathlib.Path:
+                 command: str | None = None, coefficients=None) -> pathlib.Path:
     """Write ``report.md`` and its PNG figures for a fit or a diagnosis.
 
     **Arguments:**
@@ -328,6 +328,7 @@ def write_report(subject, directory, *, force: bool = False, source=None, length
       read from).
     - `length_unit`: the unit of the stations x, for axis labels (default ``"ft"``).
     - `command`: the command line that produced the report, quoted in it.
+    - `coefficients`: a `CoefficientTable` of the (final) fit to add (``--reference``).
 
     **Returns:** the (absolute) path of ``report.md``.
     """
@@ -339,9 +340,13 @@ def write_report(subject, directory, *, force: bool = False, source=None, length
     staging.mkdir(mode=0o700)
     try:
         text = _compose(staging, fit, diagnosis, source=source, length_unit=length_unit, command=command)
+        if coefficients is not None:
+            text += "\n" + _demote(coefficients.summary()) + "\n"
         write_text(staging / "report.md", text, label="report")
-        write_text(staging / ("diagnosis.json" if diagnosis else "fit.json"), dumps(subject.to_dict()) + "\n",
-                   label="report")
+        payload = subject.to_dict()
+        if coefficients is not None:
+            payload["coefficients"] = coefficients.to_dict()
+        write_text(staging / ("diagnosis.json" if diagnosis else "fit.json"), dumps(payload) + "\n", label="report")
         write_text(staging / MARKER, "written by freeflight; `--force` may replace this folder\n", label="report")
         _share(staging)
         check_report_folder(folder, force=force, inputs=[source, _source_of(fit)])  # again, now

@@ -171,10 +171,13 @@ def _check_output(path, option: str, args, inputs=()) -> pathlib.Path | None:
     return check_output(path, label=option, inputs=inputs, replace=args.force, how="--force")
 
 
-def _write_json(subject, args) -> None:
+def _write_json(subject, args, table=None) -> None:
     from ._io import dumps, write_text
 
-    text = dumps(subject.to_dict()) + "\n"
+    payload = subject.to_dict()
+    if table is not None:
+        payload["coefficients"] = table.to_dict()
+    text = dumps(payload) + "\n"
     if args.json == "-":
         _print(text, end="")
         return
@@ -304,15 +307,46 @@ def _load_inputs(args):
     return flights, model
 
 
-def _write_outputs(args, subject, summary: str) -> None:
-    """The outputs, then the summary on stdout (unless the JSON goes there)."""
+def _reference(args):
+    """The `Reference` of ``--reference NAME=VALUE ...``, or None (checked before the fit)."""
+    if not args.reference:
+        return None
+    import dataclasses
+
+    from ._coefficients import Reference
+
+    values = _assignments(args.reference, "--reference")
+    known = [f.name for f in dataclasses.fields(Reference)]
+    unknown = [n for n in values if n not in known]
+    missing = [n for n in ("rho", "S", "d", "Iy") if n not in values]
+    if unknown or missing:
+        raise ParameterError(f"--reference: {'unknown ' + ', '.join(unknown) if unknown else ''}"
+                             f"{'; ' if unknown and missing else ''}{'missing ' + ', '.join(missing) if missing else ''}"
+                             f"; give {', '.join(known)} (the first four required)")
+    return Reference(**values)
+
+
+def _coefficient_table(args, result):
+    """The coefficient table of `result` for ``--reference``, or None."""
+    if args.reference_quantities is None:
+        return None
+    from ._coefficients import coefficients
+
+    return coefficients(result, args.reference_quantities, convention=args.convention)
+
+
+def _write_outputs(args, subject, summary: str, table=None) -> None:
+    """The outputs, then the summary on stdout (unless the JSON goes there); `table`:
+    the coefficient table of ``--reference``, added to each."""
+    if table is not None:
+        summary = f"{summary}\n\n{table.summary()}"
     if args.json is not None:  # first: the cheapest and the one scripts wait for
-        _write_json(subject, args)
+        _write_json(subject, args, table)
     if args.report is not None:
         from ._report import write_report
 
         path = write_report(subject, args.report, force=args.force, source=args.data,
-                            length_unit=args.length_unit, command=args.command_line)
+                            length_unit=args.length_unit, command=args.command_line, coefficients=table)
         _announce(args, f"report: {path}")
     if args.json != "-":
         _print(summary)
@@ -345,6 +379,7 @@ def command_fit(args) -> int:
     from ._fit import check_options, fit
 
     check_options(args.solver, args.max_iterations)
+    args.reference_quantities = _reference(args)
     flights, model = _load_inputs(args)
     options = _fit_options(args)
     _validate(model, flights, options)
@@ -352,7 +387,7 @@ def command_fit(args) -> int:
     log = None if args.quiet else IterationLog(sys.stderr, _channel_unit(model))
     result = fit(model, flights, **options, solver=args.solver, max_iterations=args.max_iterations,
                  on_iteration=log)
-    _write_outputs(args, result, result.summary())
+    _write_outputs(args, result, result.summary(), _coefficient_table(args, result))
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
@@ -381,12 +416,13 @@ def _diagnosis_status(diagnosis) -> int:
 
 
 def command_diagnose(args) -> int:
+    args.reference_quantities = _reference(args)
     flights, model = _load_inputs(args)
     options = _fit_options(args)
     _validate(model, flights, options)
     _announce(args, f"diagnosing {model.name} on {len(flights)} flight(s) from {args.data}")
     diagnosis = _diagnose(args, model, flights, options)
-    _write_outputs(args, diagnosis, diagnosis.summary())
+    _write_outputs(args, diagnosis, diagnosis.summary(), _coefficient_table(args, diagnosis.final))
     return _diagnosis_status(diagnosis)
 
 
@@ -476,6 +512,12 @@ def _add_fit_arguments(parser) -> None:
                         help="fit a coefficient the model holds fixed by default (e.g. M of tricyclic)")
     parser.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
                         help="starting values: fitted beside the data-based start, the better fit kept")
+    parser.add_argument("--reference", nargs="+", action="extend", metavar="NAME=VALUE",
+                        help="reference quantities for the aerodynamic coefficient table (Cm_alpha, Cmq + "
+                        "Cm_alpha-dot, trim, Magnus): rho= S= d= Iy= [m= Ix= V= lift_slope= drag_coefficient=], "
+                        "in consistent units (see freeflight.Reference)")
+    parser.add_argument("--convention", default="qd/2V", choices=("qd/2V", "qd/V"),
+                        help="rate that non-dimensionalises damping and Magnus in the table (default qd/2V)")
     parser.add_argument("--length-unit", default="ft", metavar="UNIT",
                         help="unit of the stations x, for report labels (default ft)")
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead of the summary")
