@@ -504,14 +504,19 @@ CPU). Flights that fail do not spoil the others; each has its own status. See
 `docs/scaling.md` for GPUs and clusters.
 
 Here: Gemini-like flights, Eq. 2 with the paper's case-2 coefficients, different
-amplitudes, 0.5° noise, each fitted alone (6 unknowns per flight).
+amplitudes, 0.5° noise, each fitted alone (6 unknowns per flight). The launch angles
+are drawn inside the model's valid range: with these coefficients the restoring
+moment $C_3 + C_4\alpha^2$ changes sign at $\sqrt{-C_3/C_4} \approx 23.5°$, and a
+flight started near or beyond it diverges (`synthesize` then names the flight and
+the blow-up guard that stopped it).
 """),
     code(SETUP),
     code('''
 n = 16 if SMALL else 1000
 truth = {"C1": -0.00607, "C2": 0.000105, "C3": 0.0208, "C4": -0.0000375}
 rng = np.random.default_rng(1)
-starts = [{"alpha0": a, "dalpha0": r} for a, r in zip(rng.uniform(3, 25, n), rng.uniform(-0.5, 0.5, n))]
+separatrix = np.sqrt(-truth["C3"] / truth["C4"])  # deg: the restoring moment vanishes there
+starts = [{"alpha0": a, "dalpha0": r} for a, r in zip(rng.uniform(3, 18, n), rng.uniform(-0.5, 0.5, n))]
 flights = synthesize("pitch-cubic", {**truth, "alpha0": 10.0, "dalpha0": 0.0}, stations=24, first=5.0,
                      length=200.0, flights=n, noise=0.5, seed=2, per_flight=starts)
 len(flights), flights.names[:3]
@@ -521,6 +526,27 @@ batch = ff.fit_batch("pitch-cubic", flights)
 display(Markdown(batch.summary()))
 frame = batch.to_dataframe()
 frame.head()
+'''),
+    md("""
+## What a failed flight looks like
+
+A flight that cannot be fitted fails alone, with its status and the reason; the
+others are fitted as they would be without it. Here one flight of a copy of the
+campaign carries a transcription error (an angle of 1e20 deg, beyond the magnitude
+limit of 1e15 on what a fit reads): it is `refused`, with the flight, row and column
+named.
+"""),
+    code('''
+import warnings
+
+bad = flights[0].with_columns(alpha=np.where(np.arange(24) == 5, 1e20, flights[0].columns["alpha"]))
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # the reason is also a warning; shown below from the result
+    mixed = ff.fit_batch("pitch-cubic", [bad, *flights[1:4]])
+record = mixed[bad.name]
+print(record.status, "|", record.message)
+print(mixed.info["refused"][0])
+print("the others:", [mixed[f.name].status for f in flights[1:4]])
 '''),
     md("""
 ## What one flight can and cannot tell

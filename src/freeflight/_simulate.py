@@ -269,7 +269,15 @@ def simulate(
     )
     states, observed = np.asarray(states), np.asarray(observed)
     if not np.all(np.isfinite(states)):
-        raise SimulationError(f"simulate {model.name!r}: integration failed ({diffrax.RESULTS[result]})")
+        row = int(np.argmax(~np.all(np.isfinite(states), axis=1)))
+        where = f"before x = {float(np.asarray(x)[row]):g}"
+        if result == diffrax.RESULTS.event_occurred:
+            why = (f"a state exceeded the blow-up guard {where} (Integrator.blow_up = {integrator.blow_up:g} x "
+                   "(1 + the largest initial state)): the motion diverges from these values, e.g. it starts "
+                   "beyond the angle where the restoring moment changes sign")
+        else:
+            why = f"{diffrax.RESULTS[result]} {where}"
+        raise SimulationError(f"simulate {model.name!r}: integration failed: {why}")
     out = {s: states[:, i] for i, s in enumerate(model.states)}
     out.update({c: observed[:, i] for i, c in enumerate(model.channel_names)})
     return out

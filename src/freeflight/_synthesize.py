@@ -21,7 +21,7 @@ import numpy as np
 from . import _policy as policy
 from . import models as catalog
 from ._data import Flight, Flights
-from ._errors import DataError, ParameterError
+from ._errors import DataError, ParameterError, SimulationError
 from ._interpolate import spline_coefficients
 from ._simulate import Integrator, simulate
 
@@ -107,12 +107,16 @@ def synthesize(
                 parameters[key] = value
         columns_constant = _constants(model, known_constants, name)
         columns_profile = {p: _sample(model, p, known_profiles, x, name) for p in model.profiles}
-        motion = simulate(
-            model, {k: _number(v, k) for k, v in parameters.items()}, x,
-            constants=columns_constant,
-            profiles={p: (x, v) for p, v in columns_profile.items()},
-            integrator=integrator,
-        )
+        try:
+            motion = simulate(
+                model, {k: _number(v, k) for k, v in parameters.items()}, x,
+                constants=columns_constant,
+                profiles={p: (x, v) for p, v in columns_profile.items()},
+                integrator=integrator,
+            )
+        except SimulationError as error:  # name the flight and what it was given
+            given_values = ", ".join(f"{k}={_number(v, k):g}" for k, v in parameters.items() if k in model.parameters)
+            raise SimulationError(f"synthesize: flight {name} ({given_values}): {error}") from None
         columns = {c: motion[c] + (rng.normal(0.0, sd, x.size) if sd > 0 else 0.0) for c in model.channel_names}
         columns.update({c: np.full(x.size, v) for c, v in columns_constant.items()})
         columns.update(columns_profile)
