@@ -71,3 +71,23 @@ def test_example_runs(index, tmp_path, monkeypatch, clean_registries):
     namespace = {"__name__": f"readme_example_{index}"}
     exec(compile(code, f"README.md example {index + 1}", "exec"), namespace)
     assert {k for k in namespace if not k.startswith("__")}  # it defined something
+
+
+SHELL = re.search(r"The same from the shell.*?```bash\n(.*?)```", TEXT, flags=re.DOTALL).group(1)
+
+
+def test_the_shell_examples_run_as_written(tmp_path, monkeypatch, capsys):
+    """Each line of the README's shell block, in an empty folder, in order (the first
+    writes the data the others read); the commands run in-process."""
+    import shlex
+
+    from freeflight.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    lines = SHELL.replace("\\\n", " ").splitlines()
+    assert lines[0].startswith("freeflight demo --data .")
+    for line in lines:
+        argv = shlex.split(line, comments=True)
+        assert argv[0] == "freeflight"
+        assert main(argv[1:]) == 0, (line, capsys.readouterr().err)
+    assert {"gemini.csv", "fit.json", "diagnosis.json", "sim.csv"} <= {p.name for p in tmp_path.iterdir()}

@@ -2,7 +2,7 @@
 
 Usage (see ``docs/cli.md``)::
 
-    freeflight demo [--out DIR] [--force]
+    freeflight demo [--out DIR] [--data DIR] [--force]
     freeflight fit DATA.csv --model NAME [--fix NAME=VALUE ...] [--per-flight NAME ...]
                    [--free NAME ...] [--guess NAME=VALUE ...] [--json OUT] [--report DIR]
                    [--force] [--quiet]
@@ -432,6 +432,14 @@ def command_demo(args) -> int:
     from .data import bundled
 
     source = bundled("gemini.csv")
+    if args.data is not None:  # only write the bundled data, for the shell examples
+        from ._io import check_output, write_text
+
+        target = pathlib.Path(args.data) / "gemini.csv"
+        check_output(target, label="--data", replace=args.force, how="--force")
+        write_text(target, source.read_text(), label="--data", replace=args.force, how="--force")
+        _announce(args, f"wrote the bundled data (four Gemini-like flights) to {target}")
+        return EXIT_OK
     check_report_folder(args.out, force=args.force, inputs=[source], label="--out")
     flights = read_flights(source)
     _announce(args, f"freeflight demo: four Gemini-like flights ({source})\n"
@@ -542,6 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="fit and diagnose bundled Gemini-like data, write a report")
     demo.add_argument("--out", default="freeflight-demo", metavar="DIR",
                       help="report folder (default ./freeflight-demo/)")
+    demo.add_argument("--data", metavar="DIR", help="only write the bundled data, DIR/gemini.csv, and stop "
+                      "(the file the shell examples of the README read)")
     _add_common(demo)
     demo.set_defaults(run=command_demo)
 
