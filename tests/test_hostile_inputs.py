@@ -307,7 +307,7 @@ def test_fuzz_option_values(text):
         except Exception as error:  # argparse turns ArgumentTypeError into the one-line error
             assert type(error).__name__ == "ArgumentTypeError", error
         else:
-            assert np.isfinite(value) and text.strip().isascii()
+            assert np.isfinite(float(value)) and text.strip().isascii()
     try:
         values = _assignments([text], "--fix")
     except ff.ParameterError as error:
