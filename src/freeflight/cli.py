@@ -487,7 +487,7 @@ def command_models(args) -> int:
 def _integer(text: str, least: int) -> int:
     if not INTEGER.fullmatch(text.strip()):
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer (ASCII digits)")
-    value = int(text)
+    value = int(text.strip())
     if value < least:
         raise argparse.ArgumentTypeError(f"{text!r} must be at least {least}")
     return value
