@@ -205,13 +205,8 @@ of attack: the fitted curve with a band of one standard error (propagated from t
 covariance of $C_3, C_4$), and the paper's.
 """),
     code('''
-largest = max(np.nanmax(np.abs(f.columns["alpha"])) for f in flights)
-alpha = np.linspace(0.0, largest, 101)  # the range the flights cover
-index = [result.free.index("C3"), result.free.index("C4")]
-covariance = result.covariance[np.ix_(index, index)]
-gradient = np.stack([alpha, alpha**3], axis=1)  # d moment / d(C3, C4)
-spread = np.sqrt(np.einsum("ij,jk,ik->i", gradient, covariance, gradient))
-moment = (result.parameters["C3"].value + result.parameters["C4"].value * alpha**2) * alpha
+static = ff.moment_curves(result)["static"]  # over the measured angles, band from the covariance
+alpha, moment, spread = static.alpha, static.value, static.stderr
 fig, ax = plt.subplots(figsize=(6.5, 4))
 ax.fill_between(alpha, moment - spread, moment + spread, alpha=0.3, label="fit +- 1 standard error")
 ax.plot(alpha, moment, label="fit")

@@ -41,7 +41,7 @@ def test_fit_report(gemini_fit, tmp_path):
     folder = path.parent
     names = {p.name for p in folder.iterdir()}
     flights = [f"fit_{i:02d}_{name}.png" for i, name in enumerate(gemini_fit.flights.names, start=1)]
-    assert names == {"report.md", "fit.json", MARKER, "residuals.png", "convergence.png", *flights}
+    assert names == {"report.md", "fit.json", MARKER, "residuals.png", "moments.png", "convergence.png", *flights}
     text = path.read_text()
     assert text.startswith("# Fit report: `pitch-cubic`")
     assert "| C3 |" in text and "gemini.csv" in text and "--model pitch-cubic" in text

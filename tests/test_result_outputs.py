@@ -68,3 +68,24 @@ def test_the_cli_gives_the_coefficient_table_with_reference(tmp_path, capsys):
     status = main(["fit", str(data), "--model", "pitch-cubic", "--reference", "rho=1", "bogus=2", "--quiet"])
     err = capsys.readouterr().err
     assert status == 2 and "unknown bogus" in err and "missing S, d, Iy" in err
+
+
+def test_moment_curves_against_the_hand_computation(result, tmp_path):
+    """The static moment (C3 + C4 alpha^2) alpha and the damping C1 + C2 alpha^2 (C2
+    fixed here: no band from it), each band propagated by hand, term by term."""
+    import numpy as np
+
+    curves = ff.moment_curves(result, alpha=[0.0, 5.0, 12.0, 20.0])
+    p = {n: result.parameters[n].value for n in ("C1", "C2", "C3", "C4")}
+    a = np.array([0.0, 5.0, 12.0, 20.0])
+    np.testing.assert_allclose(curves["static"].value, (p["C3"] + p["C4"] * a**2) * a, rtol=1e-12)
+    np.testing.assert_allclose(curves["damping"].value, p["C1"] + p["C2"] * a**2, rtol=1e-12)
+    i, j = result.free.index("C3"), result.free.index("C4")
+    cov = result.covariance
+    by_hand = np.sqrt(a**2 * cov[i, i] + 2 * a**4 * cov[i, j] + a**6 * cov[j, j])
+    np.testing.assert_allclose(curves["static"].stderr, by_hand, rtol=1e-10)
+    k = result.free.index("C1")
+    np.testing.assert_allclose(curves["damping"].stderr, np.sqrt(cov[k, k]), rtol=1e-10)
+    assert curves["static"].label == "(C3 + C4 alpha^2) alpha"
+    path = ff.write_report(result, tmp_path / "report")
+    assert (path.parent / "moments.png").exists() and "moments.png" in path.read_text()

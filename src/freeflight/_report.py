@@ -11,6 +11,9 @@ final fit it shows after its findings):
   Fig. 7), equal scales;
 - ``residuals.png``: measured - fitted against distance, all flights, one panel per
   channel, with the ± rms band;
+- ``moments.png``: the static moment and the damping against angle, with their bands
+  of one standard error (Figs. 2-3), where the model's roles name them and the fit
+  shares them between flights;
 - ``convergence.png``: the standard deviation at every iteration, log scale;
 - ``profile_<name>.png``: a known profile along the path (e.g. ``density``) where the
   model uses one;
@@ -217,6 +220,27 @@ def figure_convergence(result, unit: str = "deg"):
     ax.grid(alpha=0.3, which="both")
     state = "converged" if result.converged else f"NOT converged ({result.status})"
     ax.set_title(f"Convergence: {result.iterations} iteration(s), {state}", fontsize=11)
+    return figure
+
+
+def figure_moments(result, curves, *, length_unit: str = "ft"):
+    """The static moment and the damping against angle (the paper's Figs. 2-3), each
+    with its band of one standard error (`freeflight._curves.moment_curves`)."""
+    figure = _new_figure(5.2 * len(curves), 3.9)
+    axes = np.atleast_1d(figure.subplots(1, len(curves)))
+    titles = {"static": "Static moment", "damping": "Damping"}
+    for ax, (name, curve) in zip(axes, curves.items()):
+        finite = np.isfinite(curve.stderr)
+        ax.fill_between(curve.alpha[finite], (curve.value - curve.stderr)[finite], (curve.value + curve.stderr)[finite],
+                        color="C0", alpha=0.25, lw=0, label="± 1 standard error")
+        ax.plot(curve.alpha, curve.value, color="C0", lw=1.4, label="fit")
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        unit = "deg/" + length_unit + "^2" if name == "static" else "1/" + length_unit
+        ax.set_xlabel("angle (deg)")
+        ax.set_ylabel(_with_unit(curve.label, unit))
+        ax.set_title(f"{titles[name]}, {result.model.name}", fontsize=11)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     return figure
 
 
@@ -464,6 +488,15 @@ def _fit_figures(folder, fit, length_unit) -> list[str]:
     lines += ["### Residuals", ""]
     _save(figure_residuals(fit, length_unit=length_unit), folder / "residuals.png")
     lines += ["![Residuals against distance](residuals.png)", ""]
+    from ._curves import moment_curves
+
+    curves = moment_curves(fit)
+    if curves:
+        lines += ["### Static moment and damping against angle", "",
+                  "Over the range of measured angles, with a band of one standard error propagated from the "
+                  "covariance of the coefficients: " + "; ".join(c.label for c in curves.values()) + ".", ""]
+        _save(figure_moments(fit, curves, length_unit=length_unit), folder / "moments.png")
+        lines += ["![Static moment and damping against angle](moments.png)", ""]
     lines += ["### Convergence", ""]
     if len(fit.sd_history) > 1:
         units = {channel_unit(model, c) for c in model.channel_names}
