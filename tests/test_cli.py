@@ -22,7 +22,7 @@ from freeflight.data import bundled
 
 FIT_KEYS = {"model", "converged", "status", "message", "solver", "start", "iterations", "sd", "sd_per_flight",
             "sd_per_channel", "history", "n_observations", "n_free", "ssr", "aic", "bic", "parameters",
-            "start_values", "correlation", "warnings", "provenance", "non_finite"}
+            "start_values", "correlation", "warnings", "provenance", "non_finite", "length_unit"}
 PARAMETER_KEYS = {"value", "stderr", "fixed", "determined", "unit"}
 
 
@@ -335,7 +335,8 @@ def test_diagnose_json_structure(gemini, capsys):
     assert status == 0, err
     data = json.loads(out_json.read_text())
     assert {"base", "findings", "final", "checks", "rule"} <= set(data)
-    assert set(data["base"]) == FIT_KEYS - {"non_finite"} and set(data["final"]) == FIT_KEYS - {"non_finite"}
+    nested = FIT_KEYS - {"non_finite", "length_unit"}
+    assert set(data["base"]) == nested and set(data["final"]) == nested
     finding_keys = {"effect", "target", "parameters", "sd_before", "sd_after", "p_value", "delta_bic",
                     "holdout_gain", "cause", "accepted", "converged"}
     assert data["findings"] and all(finding_keys <= set(f) for f in data["findings"])

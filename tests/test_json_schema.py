@@ -43,7 +43,7 @@ def test_schemas_are_valid_and_accept_later_keys(name):
     root = schema(name)
     jsonschema.Draft202012Validator.check_schema(root)
     assert root["additionalProperties"] is True and root["required"] == [
-        k for k in root["properties"] if k != "non_finite"]  # non_finite: top level of a written document only
+        k for k in root["properties"] if k not in ("non_finite", "length_unit")]  # written documents only
 
 
 def test_the_diagnosis_schema_holds_the_fit_schema():

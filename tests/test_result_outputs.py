@@ -89,3 +89,9 @@ def test_moment_curves_against_the_hand_computation(result, tmp_path):
     assert curves["static"].label == "(C3 + C4 alpha^2) alpha"
     path = ff.write_report(result, tmp_path / "report")
     assert (path.parent / "moments.png").exists() and "moments.png" in path.read_text()
+
+
+def test_the_length_unit_is_written_for_L(result):
+    text = result.summary(length_unit="m")
+    assert "| 1/m^2 | |" in next(line for line in text.splitlines() if line.startswith("| C3 |"))
+    assert "unit (L: unit of x)" in result.summary()  # symbolic when the unit is not given

@@ -433,7 +433,7 @@ def _compose(folder, fit, diagnosis, *, source, length_unit, command) -> str:
     if diagnosis is not None:
         lines += _findings_section(folder, diagnosis, length_unit)
         lines += ["## The final fit", ""]
-    lines += [_demote(fit.summary()), ""]
+    lines += [_demote(fit.summary(length_unit=length_unit)), ""]
     lines += _fit_figures(folder, fit, length_unit)
     if diagnosis is not None:
         lines += ["## Diagnosis in detail", "", _demote(diagnosis.summary()), ""]

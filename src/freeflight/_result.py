@@ -28,7 +28,7 @@ from . import _statistics
 from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning
 from ._io import provenance
-from ._text import cell, number
+from ._text import cell, in_length, number
 
 # Pairs correlated above this, with a relative error above `POOR_RELATIVE_ERROR`,
 # are reported as poorly determined.
@@ -211,9 +211,11 @@ class FitResult:
 
     # -- presentation -------------------------------------------------------------------
 
-    def summary(self, correlation_threshold: float = 0.9) -> str:
+    def summary(self, correlation_threshold: float = 0.9, *, length_unit: str | None = None) -> str:
         """A Markdown report like lmfit's: statistics, values ± standard errors
-        (relative %), correlations above the threshold, warnings."""
+        (relative %) with units, correlations above the threshold, warnings.
+        `length_unit` (``"ft"``, ``"m"``): the unit of x, written for the units'
+        length symbol L (default: L stays)."""
         lines = [
             f"## Fit of `{self.model.name}` to {len(self.flights)} flight(s)",
             "",
@@ -227,11 +229,11 @@ class FitResult:
             f"- SSR {number(self.ssr, 6)}, AIC {number(self.aic, 6)}, BIC {number(self.bic, 6)}"
             + (" (undefined: the fit is exact, zero sum of squares)" if self.ssr == 0 else ""),
             "",
-            "| parameter | value | std. error | relative | unit (L: unit of x) | |",
+            "| parameter | value | std. error | relative | " + ("unit |" if length_unit else "unit (L: unit of x) |") + " |",
             "|---|---|---|---|---|---|",
         ]
         for p in self.parameters.values():
-            unit = cell(p.unit)
+            unit = cell(in_length(p.unit, length_unit))
             if p.fixed:
                 lines.append(f"| {cell(p.name)} | {number(p.value, 6)} | | | {unit} | fixed |")
             elif not p.determined:

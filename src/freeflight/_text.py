@@ -9,6 +9,7 @@ One place for what every ``summary()`` and report prints: a number that is not f
 from __future__ import annotations
 
 import math
+import re
 
 
 def number(value, digits: int = 4) -> str:
@@ -22,3 +23,9 @@ def number(value, digits: int = 4) -> str:
 def cell(text) -> str:
     """`text` safe inside a Markdown table cell."""
     return " ".join(str(text).split()).replace("|", "\\|")
+
+
+def in_length(unit: str, length_unit: str | None) -> str:
+    """A model's unit string with its length symbol ``L`` written as `length_unit`
+    (``"1/(L deg^2)"`` -> ``"1/(ft deg^2)"``); unchanged when `length_unit` is None."""
+    return unit if not length_unit else re.sub(r"\bL\b", length_unit, unit)

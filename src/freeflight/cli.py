@@ -174,7 +174,7 @@ def _check_output(path, option: str, args, inputs=()) -> pathlib.Path | None:
 def _write_json(subject, args, table=None) -> None:
     from ._io import dumps, write_text
 
-    payload = subject.to_dict()
+    payload = {**subject.to_dict(), "length_unit": args.length_unit}  # what L stands for in the units
     if table is not None:
         payload["coefficients"] = table.to_dict()
     text = dumps(payload) + "\n"
@@ -387,7 +387,7 @@ def command_fit(args) -> int:
     log = None if args.quiet else IterationLog(sys.stderr, _channel_unit(model))
     result = fit(model, flights, **options, solver=args.solver, max_iterations=args.max_iterations,
                  on_iteration=log)
-    _write_outputs(args, result, result.summary(), _coefficient_table(args, result))
+    _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result))
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
