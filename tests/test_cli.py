@@ -453,3 +453,12 @@ def test_console_script_reports_bad_input_in_one_line(tmp_path):
     assert done.returncode == 2
     assert done.stdout == ""
     assert done.stderr.strip() == f"freeflight: error: {path}: file is empty"
+
+
+def test_columns_renames_the_data_to_the_models_names(gemini, capsys):
+    renamed = gemini.parent / "aoa.csv"
+    renamed.write_text(gemini.read_text().replace("flight,x,alpha", "flight,x,AoA", 1))
+    status, out, _ = run(["fit", renamed, "--model", "pitch-cubic", "--columns", "AoA=alpha", "--quiet"], capsys)
+    assert status == 0 and "| C3 |" in out
+    status, _, err = run(["fit", renamed, "--model", "pitch-cubic", "--columns", "AoA", "--quiet"], capsys)
+    assert_one_line_error(status, err, "expected COLUMN=NAME")

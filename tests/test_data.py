@@ -645,3 +645,15 @@ def test_property_dataframe_only_data_errors(rows):
         return
     for f in flights:
         assert np.isfinite(f.x).all() and (np.diff(f.x) > 0).all() and not np.isinf(f.channel("alpha")).any()
+
+
+def test_columns_maps_the_data_names_to_the_models(tmp_path):
+    path = tmp_path / "range.csv"
+    path.write_text("flight,x,AoA,rho\nr1,0,1.5,1.0\nr1,10,2.5,0.9\nr2,0,0.5,1.0\n")
+    flights = read_flights(path, columns={"AoA": "alpha", "rho": "density"})
+    assert set(flights["r1"].columns) == {"alpha", "density"} and flights.source == str(path)
+    assert list(flights["r1"].columns["alpha"]) == [1.5, 2.5] and flights.sha256 == read_flights(path).sha256
+    with pytest.raises(DataError, match=r"columns= names 'aoa', not in the data; columns: AoA, rho"):
+        read_flights(path, columns={"aoa": "alpha"})
+    with pytest.raises(DataError, match="two columns the name 'rho'"):
+        read_flights(path, columns={"AoA": "rho"})

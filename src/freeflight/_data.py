@@ -476,7 +476,7 @@ def _is_dataframe(obj) -> bool:
     return pandas is not None and isinstance(obj, pandas.DataFrame)
 
 
-def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
+def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mapping[str, str] | None = None) -> Flights:
     """Read flights in the long layout from a CSV file or a pandas DataFrame.
 
     One row per station: a column naming the flight, a column with the station, and
@@ -489,11 +489,16 @@ def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
     - `flight`, `x`: the names of the flight and station columns, when they are not
       ``flight`` and ``x``: ``read_flights(df, flight="shot", x="range")``. They
       become `Flight.name` and `Flight.x`; every other column keeps its name.
+    - `columns`: ``{column in the data: name}`` for the channel and input columns
+      whose names are not the model's: ``columns={"AoA": "alpha", "rho": "density"}``.
+      A column it names must exist, and no two may end with one name.
 
     **Returns:** the `Flights`, in order of first appearance, with `source` = the path
     (None for a DataFrame).
     """
     flight, x = _roles(flight, x)
+    if columns is not None:
+        return _renamed(read_flights(source, flight=flight, x=x), columns)
     if _is_dataframe(source):
         from ._frame import frame_columns
 
@@ -506,6 +511,25 @@ def read_flights(source, *, flight: str = "flight", x: str = "x") -> Flights:
         raise DataError(f"read_flights: cannot read a {type(path).__name__} path; pass a str or pathlib.Path")
     text, digest = _read_text(path)
     return Flights(_assemble(_parse_csv(text, path, flight, x)), source=path, sha256=digest)
+
+
+def _renamed(flights: Flights, columns) -> Flights:
+    """`flights` with the columns renamed by `columns` (``{old: new}``), checked."""
+    if not isinstance(columns, Mapping) or not all(isinstance(k, str) and isinstance(v, str) and v
+                                                  for k, v in columns.items()):
+        raise DataError(f"read_flights: columns must map column names to names, got {columns!r}")
+    where = flights.source or "DataFrame"
+    present = list(dict.fromkeys(c for f in flights for c in f.columns))
+    missing = [c for c in columns if c not in present]
+    if missing:
+        raise DataError(f"{where}: columns= names {', '.join(map(repr, missing))}, not in the data; "
+                        f"columns: {', '.join(present)}")
+    final = [columns.get(c, c) for c in present]
+    twice = sorted({n for n in final if final.count(n) > 1})
+    if twice or any(n in ("flight", "x") for n in columns.values()):
+        raise DataError(f"{where}: columns= gives two columns the name {', '.join(map(repr, twice or ['flight/x']))}")
+    return Flights([Flight(f.name, f.x, {columns.get(c, c): v for c, v in f.columns.items()}) for f in flights],
+                   flights.source, flights.sha256)
 
 
 def _cell(value: float) -> str:

@@ -302,9 +302,22 @@ def _load_inputs(args):
             from ._errors import DataError
 
             raise DataError(f"--json {args.json}: inside the --report folder, which is replaced as a whole")
-    flights = read_flights(args.data)
+    flights = read_flights(args.data, columns=_renames(args.columns))
     model = load_model(args.model)
     return flights, model
+
+
+def _renames(pairs) -> dict[str, str] | None:
+    """``--columns AoA=alpha rho=density`` -> ``{"AoA": "alpha", ...}`` (None if not given)."""
+    if not pairs:
+        return None
+    renames = {}
+    for pair in pairs:
+        old, equals, new = pair.partition("=")
+        if not equals or not old.strip() or not new.strip():
+            raise ParameterError(f"--columns {pair!r}: expected COLUMN=NAME")
+        renames[old.strip()] = new.strip()
+    return renames
 
 
 def _reference(args):
@@ -514,6 +527,8 @@ def _add_fit_arguments(parser) -> None:
                         help="catalog model (see 'freeflight models') or path/to/file.py:Name (runs that file)")
     parser.add_argument("--fix", nargs="+", action="extend", metavar="NAME=VALUE",
                         help="hold a parameter fixed: C2=0 (every flight) or alpha0[run575]=12 (one flight)")
+    parser.add_argument("--columns", nargs="+", action="extend", metavar="COLUMN=NAME",
+                        help="rename data columns to the model's names: AoA=alpha rho=density")
     parser.add_argument("--per-flight", nargs="+", action="extend", metavar="NAME",
                         help="coefficients each flight fits its own value of (C3), or one flight (C3[run582])")
     parser.add_argument("--free", nargs="+", action="extend", metavar="NAME",
