@@ -59,7 +59,8 @@ def fit(
     - `guess`: starting values by name. A guess is a candidate, not a command: the
       fit from it (the data-based start filling in what it does not name) and the fit
       from the data-based start alone are both made, and the better one is returned
-      (converged before not, then the smaller sum of squares); ``result.start`` says
+      (converged before not, then a distinct minimum of smaller sum of squares:
+      `policy.better_minimum`; a tie keeps the guess); ``result.start`` says
       which (``"guess"`` or ``"data"``), and a `StartWarning` says when the guess lost.
     - `solver`: ``"auto"``, ``"levenberg-marquardt"``, ``"damped-gauss-newton"`` or
       ``"gauss-newton"`` (`freeflight._policy`), or an optimistix least-squares
@@ -125,7 +126,7 @@ def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, optio
     if best.start == "guess":
         return best
     if "guess" in failures:
-        why = "it does not integrate"
+        why = f"it does not integrate for {', '.join(problem.failed_flights(guessed[0])) or 'some flight'}"
     elif not fits["guess"].converged:
         why = f"it did not converge: {fits['guess'].status}"
     else:
