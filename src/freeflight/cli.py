@@ -345,7 +345,11 @@ def _coefficient_table(args, result):
         return None
     from ._coefficients import coefficients
 
-    return coefficients(result, args.reference_quantities, convention=args.convention)
+    try:
+        return coefficients(result, args.reference_quantities, convention=args.convention)
+    except FreeflightError as error:  # after the fit: its outputs are still written, without the table
+        warnings.warn(f"no coefficient table: {_one_line(error)}", stacklevel=2)
+        return None
 
 
 def _write_outputs(args, subject, summary: str, table=None) -> None:
