@@ -462,3 +462,15 @@ def test_columns_renames_the_data_to_the_models_names(gemini, capsys):
     assert status == 0 and "| C3 |" in out
     status, _, err = run(["fit", renamed, "--model", "pitch-cubic", "--columns", "AoA", "--quiet"], capsys)
     assert_one_line_error(status, err, "expected COLUMN=NAME")
+
+
+def test_batch_fits_every_flight_alone_and_writes_json_and_table(gemini, capsys):
+    out, table = gemini.parent / "batch.json", gemini.parent / "batch.csv"
+    status, text, err = run(["batch", gemini, "--model", "pitch-cubic", "--json", out, "--table", table], capsys)
+    assert status == 0, err
+    assert text.startswith("# Batch fit: pitch-cubic, 4 flights") and "converged: 4 of 4" in text
+    assert "4/4" in err  # the progress bar
+    assert json.loads(out.read_text())["n_converged"] == 4
+    assert table.read_text().splitlines()[0].startswith("flight,converged,status")
+    status, _, err = run(["batch", gemini, "--model", "pitch-cubic", "--table", gemini], capsys)
+    assert_one_line_error(status, err, "input data")

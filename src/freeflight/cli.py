@@ -7,6 +7,8 @@ Usage (see ``docs/cli.md``)::
                    [--free NAME ...] [--guess NAME=VALUE ...] [--json OUT] [--report DIR]
                    [--force] [--quiet]
     freeflight diagnose DATA.csv --model NAME [same options]
+    freeflight batch DATA.csv --model NAME [--fix NAME=VALUE ...] [--free NAME ...]
+                     [--guess NAME=VALUE ...] [--json OUT] [--table OUT.csv] [--force] [--quiet]
     freeflight simulate --model NAME --set NAME=VALUE ... --stations N --length L
                         [--noise SD --seed S] [--flights K] --out data.csv
     freeflight models
@@ -443,6 +445,40 @@ def command_diagnose(args) -> int:
     return _diagnosis_status(diagnosis)
 
 
+def command_batch(args) -> int:
+    """Every flight of the file fitted alone (`fit_batch`), with a progress bar."""
+    from ._batch import fit_batch
+    from ._data import read_flights
+    from ._io import check_output, write_text
+
+    inputs = [args.data]
+    if args.json is not None:
+        _check_output(args.json, "--json", args, inputs)
+    if args.table is not None:
+        check_output(args.table, label="--table", inputs=inputs, replace=args.force, how="--force")
+    flights = read_flights(args.data, columns=_renames(args.columns))
+    model = load_model(args.model)
+    options = {"fix": _assignments(args.fix, "--fix"), "free": tuple(args.free or ()),
+               "guess": _assignments(args.guess, "--guess") or None}
+    _announce(args, f"fitting {model.name} to each of {len(flights)} flight(s) from {args.data}")
+    bar = None if args.quiet else ProgressBar(sys.stderr)
+    try:
+        result = fit_batch(model, flights, **options, max_iterations=args.max_iterations,
+                           progress=None if bar is None else (lambda done, total: bar(done, total, "flights")))
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.json is not None:
+        _write_json(result, args)
+    if args.table is not None:
+        write_text(args.table, result.to_dataframe().to_csv(), label="--table", inputs=inputs, replace=args.force,
+                   how="--force")
+        _announce(args, f"table: {args.table}")
+    if args.json != "-":
+        _print(result.summary())
+    return EXIT_OK if result.n_converged == len(result) else EXIT_NOT_CONVERGED
+
+
 def command_demo(args) -> int:
     from ._data import read_flights
     from ._report import check_report_folder, write_report
@@ -587,6 +623,24 @@ def build_parser() -> argparse.ArgumentParser:
     diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it")
     _add_fit_arguments(diagnose)
     diagnose.set_defaults(run=command_diagnose)
+
+    batch = commands.add_parser("batch", help="fit every flight of a file alone (fit_batch), many at once")
+    batch.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
+    batch.add_argument("--model", required=True, metavar="NAME", help="catalog model or path/to/file.py:Name")
+    batch.add_argument("--fix", nargs="+", action="extend", metavar="NAME=VALUE",
+                       help="hold a coefficient or initial condition fixed for every flight")
+    batch.add_argument("--free", nargs="+", action="extend", metavar="NAME",
+                       help="fit a coefficient the model holds fixed by default")
+    batch.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
+                       help="starting values for every flight: fitted beside the data-based start")
+    batch.add_argument("--columns", nargs="+", action="extend", metavar="COLUMN=NAME",
+                       help="rename data columns to the model's names: AoA=alpha")
+    batch.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
+                       help="budget of differential corrections per flight (default 100)")
+    batch.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md, batch); - for stdout")
+    batch.add_argument("--table", metavar="OUT.csv", help="write one row per flight (status, values, stderr) as CSV")
+    _add_common(batch)
+    batch.set_defaults(run=command_batch, length_unit="ft")
 
     simulate = commands.add_parser("simulate", help="write synthetic flights in the data format")
     simulate.add_argument("--model", required=True, metavar="NAME", help="catalog model or path/to/file.py:Name")

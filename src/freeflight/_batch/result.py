@@ -141,7 +141,7 @@ class BatchResult:
         lines.append(f"- converged: {self.n_converged} of {n}"
                      + "".join(f"; {s}: {c}" for s, c in self._counts().items() if s != "converged"))
         if math.isfinite(seconds) and seconds > 0:
-            lines.append(f"- time: {seconds:.2f} s ({n / seconds:.0f} fits/s)")
+            lines.append(f"- time: {seconds:.2f} s ({number(n / seconds, 3)} fits/s)")
         ok = self.converged
         if ok.any():
             lines.append(f"- iterations: median {np.median(self.iterations[ok]):.0f}, max {self.iterations[ok].max()}")
