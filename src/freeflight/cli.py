@@ -561,7 +561,8 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def _add_fit_arguments(parser) -> None:
+def _add_inputs(parser) -> None:
+    """The data, the model and the choices of unknowns: fit, diagnose and batch."""
     parser.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
     parser.add_argument("--model", required=True, metavar="NAME",
                         help="catalog model (see 'freeflight models') or path/to/file.py:Name (runs that file)")
@@ -569,12 +570,16 @@ def _add_fit_arguments(parser) -> None:
                         help="hold a parameter fixed: C2=0 (every flight) or alpha0[run575]=12 (one flight)")
     parser.add_argument("--columns", nargs="+", action="extend", metavar="COLUMN=NAME",
                         help="rename data columns to the model's names: AoA=alpha rho=density")
-    parser.add_argument("--per-flight", nargs="+", action="extend", metavar="NAME",
-                        help="coefficients each flight fits its own value of (C3), or one flight (C3[run582])")
     parser.add_argument("--free", nargs="+", action="extend", metavar="NAME",
                         help="fit a coefficient the model holds fixed by default (e.g. M of tricyclic)")
     parser.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
                         help="starting values: fitted beside the data-based start, the better fit kept")
+
+
+def _add_fit_arguments(parser) -> None:
+    _add_inputs(parser)
+    parser.add_argument("--per-flight", nargs="+", action="extend", metavar="NAME",
+                        help="coefficients each flight fits its own value of (C3), or one flight (C3[run582])")
     parser.add_argument("--reference", nargs="+", action="extend", metavar="NAME=VALUE",
                         help="reference quantities for the aerodynamic coefficient table (Cm_alpha, Cmq + "
                         "Cm_alpha-dot, trim, Magnus): rho= S= d= Iy= [m= Ix= V= lift_slope= drag_coefficient=], "
@@ -625,16 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
     diagnose.set_defaults(run=command_diagnose)
 
     batch = commands.add_parser("batch", help="fit every flight of a file alone (fit_batch), many at once")
-    batch.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
-    batch.add_argument("--model", required=True, metavar="NAME", help="catalog model or path/to/file.py:Name")
-    batch.add_argument("--fix", nargs="+", action="extend", metavar="NAME=VALUE",
-                       help="hold a coefficient or initial condition fixed for every flight")
-    batch.add_argument("--free", nargs="+", action="extend", metavar="NAME",
-                       help="fit a coefficient the model holds fixed by default")
-    batch.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
-                       help="starting values for every flight: fitted beside the data-based start")
-    batch.add_argument("--columns", nargs="+", action="extend", metavar="COLUMN=NAME",
-                       help="rename data columns to the model's names: AoA=alpha")
+    _add_inputs(batch)
     batch.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
                        help="budget of differential corrections per flight (default 100)")
     batch.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md, batch); - for stdout")
