@@ -154,9 +154,7 @@ def check_options(solver, max_iterations) -> None:
     if not isinstance(solver, optx.AbstractLeastSquaresSolver) and (not isinstance(solver, str)
                                                                    or solver not in policy.SOLVERS):
         raise ParameterError(f"unknown solver {solver!r}; use one of {', '.join(policy.SOLVERS)}")
-    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
-        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
-    policy.check_limit("max_iterations", int(max_iterations), "max_iterations")
+    policy.check_iterations(max_iterations)
 
 
 def corrections(problem: Problem, solver, max_iterations: int, *, slots: int = 1,

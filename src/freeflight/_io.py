@@ -24,6 +24,7 @@ One policy for every output of the package (`FitResult.to_json`, `Diagnosis.to_j
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import math
 import os
@@ -226,6 +227,14 @@ def provenance(flights=None) -> dict:
     """Where a result came from, for its JSON: the input file and the SHA-256 of its
     bytes as read (None when the flights were not read from a file), and the
     versions of freeflight and of the libraries that computed it."""
+    return {"input": getattr(flights, "source", None), "input_sha256": getattr(flights, "sha256", None),
+            **_versions()}
+
+
+@functools.cache
+def _versions() -> dict:
+    """The versions `provenance` records (read once per process: a diagnosis's JSON
+    holds a fit for every candidate)."""
     import platform
     from importlib import metadata
 
@@ -237,10 +246,6 @@ def provenance(flights=None) -> dict:
         except metadata.PackageNotFoundError:
             return None
 
-    return {
-        "input": getattr(flights, "source", None),
-        "input_sha256": getattr(flights, "sha256", None),
-        "freeflight": freeflight.__version__,
-        **{name: version(name) for name in ("jax", "jaxlib", "diffrax", "optimistix", "numpy")},
-        "python": platform.python_version(),
-    }
+    return {"freeflight": freeflight.__version__,
+            **{name: version(name) for name in ("jax", "jaxlib", "diffrax", "optimistix", "numpy")},
+            "python": platform.python_version()}

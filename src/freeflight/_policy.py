@@ -77,6 +77,16 @@ MAX_ITERATIONS = 100
 LIMITS = {"max_iterations": 100_000, "max_stations": 10_000_000}
 
 
+def check_iterations(max_iterations) -> None:
+    """Raise `ParameterError` unless `max_iterations` is a positive integer within
+    ``LIMITS["max_iterations"]`` (`fit`, `fit_batch` and the CLI check it here)."""
+    from ._errors import ParameterError
+
+    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
+        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
+    check_limit("max_iterations", int(max_iterations), "max_iterations")
+
+
 def check_limit(name: str, value: int, what: str) -> None:
     """Raise `ParameterError` if `value` exceeds the limit `name` (of `LIMITS`, or its
     environment variable); `what` says which argument gave it."""

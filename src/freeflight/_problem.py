@@ -31,6 +31,7 @@ What `Problem.build` refuses, in one place for `fit`, `fit_batch` and `diagnose`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from collections.abc import Iterable, Mapping
 
@@ -193,18 +194,8 @@ class Problem:
                 # A bracketed guess beats a base-name guess for the same parameter.
                 if split_name(given)[1] is not None or name not in chosen:
                     chosen[name] = parameter_value(value, f"guess {given!r}")
-        shared_fixed = {layout.base[n]: v for n, v in layout.fixed.items() if layout.flight[n] is None}
-        defaults = default_start(self.model, self.flights, shared_fixed)
-        candidates = [{}]
-        if self.model.start is not None and not set(layout.free) <= set(chosen):
-            try:  # a heuristic's values are checked below: its overflows need no warning
-                with np.errstate(all="ignore"):
-                    suggested = self.model.start(self.model, self.flights, shared_fixed) or {}
-            except Exception as error:  # a start heuristic must never stop a fit
-                warnings.warn(f"model {self.model.name!r}: starting-value estimate failed ({error}); using defaults",
-                              stacklevel=3)
-                suggested = {}
-            candidates = [suggested] if isinstance(suggested, Mapping) else list(suggested) or [{}]
+        defaults = self._defaults
+        candidates = self._suggested if self.model.start is not None and not set(layout.free) <= set(chosen) else [{}]
 
         def assemble(suggested):
             values = []
@@ -218,6 +209,29 @@ class Problem:
         starts = np.array([assemble(c) for c in candidates])
         first = np.unique(starts, axis=0, return_index=True)[1]
         return starts[np.sort(first)]
+
+    @functools.cached_property
+    def _defaults(self) -> dict:
+        """`default_start` of this problem (observed states at x = 0)."""
+        return default_start(self.model, self.flights, self._shared_fixed)
+
+    @functools.cached_property
+    def _suggested(self) -> list[dict]:
+        """The model's data-based start candidates, computed once per problem (a fit
+        with a guess uses them twice: under the guess and alone)."""
+        try:  # a heuristic's values are checked where they are used: its overflows need no warning
+            with np.errstate(all="ignore"):
+                suggested = self.model.start(self.model, self.flights, self._shared_fixed) or {}
+        except Exception as error:  # a start heuristic must never stop a fit
+            warnings.warn(f"model {self.model.name!r}: starting-value estimate failed ({error}); using defaults",
+                          stacklevel=4)
+            suggested = {}
+        return [suggested] if isinstance(suggested, Mapping) else list(suggested) or [{}]
+
+    @property
+    def _shared_fixed(self) -> dict:
+        layout = self.layout
+        return {layout.base[n]: v for n, v in layout.fixed.items() if layout.flight[n] is None}
 
     def _ssr(self, theta) -> float:
         """Sum of squared residuals at `theta` (inf where an integration fails)."""

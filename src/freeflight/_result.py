@@ -312,7 +312,7 @@ class FitResult:
         from ._io import to_json
 
         return to_json(self.to_dict(), path, indent=indent, overwrite=overwrite,
-                       inputs=[getattr(self.flights, "source", None)])
+                       inputs=[self.flights.source])
 
     def to_dataframe(self):
         """A pandas DataFrame: one row per parameter (value, stderr, relative, fixed,

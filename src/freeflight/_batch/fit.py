@@ -132,9 +132,7 @@ def fit_batch(
     n = len(flights)
     if solver not in policy.SOLVERS:
         raise ParameterError(f"unknown solver {solver!r} for fit_batch; use one of {', '.join(policy.SOLVERS)}")
-    if not isinstance(max_iterations, (int, np.integer)) or isinstance(max_iterations, bool) or max_iterations < 1:
-        raise ParameterError(f"max_iterations must be a positive integer, not {max_iterations!r}")
-    policy.check_limit("max_iterations", int(max_iterations), "max_iterations")
+    policy.check_iterations(max_iterations)
     plan = _plan(model, n, fix, free, integrator)
     _check_flights(plan, flights)
     refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}

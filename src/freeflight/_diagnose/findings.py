@@ -220,4 +220,4 @@ class Diagnosis:
         from .._io import to_json
 
         return to_json(self.to_dict(), path, indent=indent, overwrite=overwrite,
-                       inputs=[getattr(self.base.flights, "source", None)])
+                       inputs=[self.base.flights.source])
