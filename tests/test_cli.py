@@ -22,8 +22,9 @@ from freeflight.data import bundled
 
 FIT_KEYS = {"model", "converged", "status", "message", "solver", "start", "iterations", "sd", "sd_per_flight",
             "sd_per_channel", "history", "n_observations", "n_free", "ssr", "aic", "bic", "parameters",
-            "start_values", "correlation", "warnings", "provenance", "non_finite", "length_unit"}
-PARAMETER_KEYS = {"value", "stderr", "fixed", "determined", "unit"}
+            "start_values", "correlation", "warnings", "provenance", "non_finite", "length_unit", "noise_model",
+            "noise", "relaxations", "residual_model", "chi_square", "reduced_chi_square"}
+PARAMETER_KEYS = {"value", "stderr", "stderr_white", "fixed", "determined", "unit"}
 
 
 @pytest.fixture

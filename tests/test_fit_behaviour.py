@@ -141,7 +141,7 @@ def test_the_compiled_solve_keeps_its_log_without_a_host_callback():
     flights = decay_flights()
     problem = ff.Problem.build(DECAY, flights)
     assert "debug_callback" not in _window_jaxpr(problem, problem.starting_values({"k": 1e-3})[None])
-    result = ff.fit(DECAY, flights, guess={"k": 1e-3})
+    result = ff.fit(DECAY, flights, guess={"k": 1e-3}, noise="common")  # one solve (no per-channel relaxation)
     assert result.converged and len(result.log) >= 2 and result.sd_history[-1] < result.sd_history[0]
 
 

@@ -8,7 +8,7 @@ with respect to that flight's own coefficients and initial conditions (a few
 tangents, not one per unknown of the whole fit); the blocks are then placed in the
 columns of the unknowns they came from::
 
-    r(theta) = measured - observed(theta)       (every flight, station, channel; 0 where not measured)
+    r(theta) = (measured - observed(theta)) / sigma   (every flight, station, channel; 0 where not measured)
     J(theta) = dr / dtheta
 
 `Objective` is the function optimistix sees: residuals in scaled unknowns u
@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
 from ._model import Model
-from ._simulate import FlightArrays, Integrator, blow_up_limit, flight_functions, over_flights, solve_flight
+from ._simulate import FlightArrays, Integrator, blow_up_limit, controller, flight_functions, over_flights, solve_flight
 
 
 class Member(eqx.Module):
@@ -133,7 +133,7 @@ class _Frozen(diffrax.AbstractAdaptiveSolver):
         return jnp.where(ok, y1, jnp.inf), jnp.where(ok, error, 0.0), dense, solver_state, result
 
 
-def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines):
+def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines, breaks):
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
@@ -166,7 +166,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
         dt0=None,
         y0=initial,
         saveat=diffrax.SaveAt(ts=x),
-        stepsize_controller=diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol, norm=worst_flight),
+        stepsize_controller=controller(integrator, jnp.sort(breaks.ravel()), norm=worst_flight),
         adjoint=diffrax.ForwardMode(),
         max_steps=integrator.max_steps,
         throw=False,
@@ -191,12 +191,13 @@ def _observed(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
     coefficients, initial = local[:, :n_coef], local[:, n_coef:]
     if shared:
         return _solve_shared(model, integrator, coefficients, initial, data.x[0], data.constants, data.knots,
-                             data.splines)
+                             data.splines, data.breaks)
 
-    def one(c, y0, x, k, kn, sp):
-        return solve_flight(model, integrator, c, y0, x, k, kn, sp)[1]
+    def one(c, y0, x, k, kn, sp, br):
+        return solve_flight(model, integrator, c, y0, x, k, kn, sp, br)[1]
 
-    observed = over_flights(one, coefficients, initial, data.x, data.constants, data.knots, data.splines)
+    observed = over_flights(one, coefficients, initial, data.x, data.constants, data.knots, data.splines,
+                            data.breaks)
     return observed, jnp.asarray(True)
 
 
@@ -213,14 +214,14 @@ def _flight_jacobians(evaluation: Evaluation, local, data: FlightArrays, shared:
         model, integrator = evaluation.model, evaluation.integrator
         n_coef = len(model.coefficients)
 
-        def one(v, x, constants, knots, splines):
+        def one(v, x, constants, knots, splines, breaks):
             def observed(v):
-                out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines)[1]
+                out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines, breaks)[1]
                 return out, out
 
             return jax.jacfwd(observed, has_aux=True)(v)
 
-        jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines)
+        jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines, data.breaks)
         return observed, jacobian, jnp.asarray(True)
     if evaluation.jacobian == "forward":
         def shifted(d):
@@ -265,9 +266,9 @@ def _placed(theta, slots, data: FlightArrays, observed, local_jacobian):
     Jacobians: column p collects every local derivative whose slot is p (slots >= p
     index fixed values and fall outside)."""
     measured = data.mask > 0
-    residuals = jnp.where(measured, data.measured - observed, 0.0).ravel()
+    residuals = jnp.where(measured, (data.measured - observed) * data.weight, 0.0).ravel()
     placement = (slots[:, :, None] == jnp.arange(theta.shape[0])).astype(theta.dtype)  # (F, K, p)
-    local_jacobian = jnp.where(measured[..., None], -local_jacobian, 0.0)
+    local_jacobian = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
     jacobian = jnp.einsum("fsck,fkp->fscp", local_jacobian, placement).reshape(residuals.shape[0], -1)
     return residuals, jacobian
 

@@ -25,10 +25,11 @@ import numpy as np
 import optimistix as optx
 
 from . import _corrections
+from . import _noise
 from . import _policy as policy
-from ._errors import FitError, ParameterError, StartWarning
+from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
-from ._result import FitResult, IterationRecord, make_result
+from ._result import FitResult, IterationRecord, make_result, residuals_in_units
 
 
 def fit(
@@ -44,6 +45,8 @@ def fit(
     max_iterations: int = policy.MAX_ITERATIONS,
     on_iteration: Callable[[IterationRecord], None] | None = None,
     restart: bool = True,
+    noise=None,
+    interpolation: Mapping[str, str] | None = None,
 ) -> FitResult:
     """Fit `model` to `flights` by differential corrections.
 
@@ -72,6 +75,15 @@ def fit(
       accepted correction (the CLI prints the paper-style log with it).
     - `restart`: False makes the guess the only start (no fit from the data-based
       start beside it).
+    - `noise`: the noise model (`freeflight._noise`): ``"common"`` (one sigma,
+      estimated; the default when every channel has the same unit),
+      ``"per-channel"`` (one sigma per channel, estimated by maximum likelihood with
+      the unknowns; the default when the channels' units differ or are not given),
+      or ``{channel: sigma}`` of known sigmas (in the channels' units; per-station
+      sigmas come from columns ``sigma_<channel>``, used by default when every
+      channel has one). ``result.noise`` gives the sigmas.
+    - `interpolation`: ``{profile: "cubic" | "linear" | "previous"}`` for the known
+      profiles (default cubic; linear or zero-order hold for step-like inputs).
 
     **Returns:** a `FitResult`. A fit that does not converge returns its best iterate
     with ``converged=False`` and the reason in ``status``/``message``.
@@ -86,7 +98,7 @@ def fit(
     from . import models
 
     problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
-                            integrator=integrator)
+                            integrator=integrator, noise=noise, interpolation=interpolation)
     check_options(solver, max_iterations)
     options = dict(solver=solver, max_iterations=max_iterations)
     guessed = problem.start_candidates(guess)
@@ -95,6 +107,8 @@ def fit(
         result = dataclasses.replace(solve(problem, data, **options), start="guess" if guess else "data")
     else:
         result = _better_start(problem, guessed, data, options)
+    if problem.noise.relax:
+        result = relax(result, options)
     if on_iteration is not None:
         for record in result.log:
             on_iteration(record)
@@ -134,6 +148,42 @@ def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, optio
     note = f"the fit from the given guess lost to the fit from the data-based start ({why})"
     warnings.warn(note, StartWarning, stacklevel=3)
     return dataclasses.replace(best, message=f"{note}; {best.message}", warnings=(note, *best.warnings))
+
+
+def relax(result: FitResult, options: dict) -> FitResult:
+    """The per-channel maximum-likelihood fit from `result` (`freeflight._noise`):
+    each channel's sigma set to the root mean square of its residuals, then refitted
+    from the solution, until no sigma changes by more than `policy.RELAX_TOLERANCE`
+    of itself. A relaxation that has not settled after `policy.MAX_RELAXATIONS`
+    refits, or whose refit does not converge, says so in the result's warnings.
+    The result's log and sd history run through every refit (each refit's weights
+    are new, so the sd may step up where one begins)."""
+    first = result
+    noise = result.problem.noise
+    data = result.problem.data
+    note, log, steps = None, list(result.log), result.steps
+    for count in range(1, policy.MAX_RELAXATIONS + 1):
+        sigma = _noise.estimate(residuals_in_units(result.problem, result.residual_vector), data.mask, data.measured,
+                                result.model.channel_names)
+        if _noise.settled(noise.sigma, sigma):
+            break
+        noise = dataclasses.replace(noise, sigma=sigma)
+        result = solve(result.problem.with_noise(noise), result.free_values, **options)
+        log += [dataclasses.replace(r, iteration=len(log) + i) for i, r in enumerate(result.log[1:])]
+        steps += result.steps
+        result = dataclasses.replace(result, relaxations=count)
+        if not result.converged:
+            note = f"the per-channel noise relaxation stopped: refit {count} did not converge ({result.status})"
+            break
+    else:
+        note = (f"the per-channel noise did not settle in {policy.MAX_RELAXATIONS} refits (sigmas still changing by "
+                f"more than {policy.RELAX_TOLERANCE:g})")
+    result = dataclasses.replace(result, start=first.start, start_values=first.start_values, log=tuple(log),
+                                 sd_history=tuple(r.sd for r in log), iterations=len(log) - 1, steps=steps)
+    if note:
+        warnings.warn(note, FreeflightWarning, stacklevel=3)
+        result = dataclasses.replace(result, warnings=(*result.warnings, note))
+    return result
 
 
 def _better(a: FitResult, b: FitResult) -> bool:

@@ -1,17 +1,24 @@
-"""Cubic-spline interpolation of known profiles (density, time, ...) along x.
+"""Interpolation of known profiles (density, time, control inputs, ...) along x.
 
-The spline is fitted once in NumPy when a problem is built and evaluated in JAX
-inside the vector field, so it is smooth (C2) in x, which adaptive step control
-needs, and cheap. End conditions are clamped, with end slopes from the quadratic
-through the three end points (fourth-order accurate inside, third at the ends);
-two points give a straight line.
+Each profile is interpolated by one of `KINDS`, chosen per input
+(``interpolation={"de": "linear"}``; default ``"cubic"``):
+
+- ``"cubic"``: a C2 cubic spline, smooth in x, which adaptive step control needs,
+  for smooth profiles such as density. End conditions are clamped, with end slopes
+  from the quadratic through the three end points (fourth-order accurate inside,
+  third at the ends); two points give a straight line.
+- ``"linear"``: straight lines between the samples (a sampled step-like input such as
+  an elevator deflection: a cubic overshoots its steps);
+- ``"previous"``: each sample held until the next (zero-order hold).
+
+All three are stored alike, as per-segment cubics ``a + b dx + c dx^2 + d dx^3`` fitted
+once in NumPy when a problem is built and evaluated in JAX inside the vector field.
 
 Kept rather than diffrax's `CubicInterpolation`: its `backward_hermite_coefficients`
 give a C1 Hermite cubic with backward-difference slopes (first-order accurate, a jump
 in the second derivative at every knot, which the step controller sees), where this
 spline is C2 with fourth-order slopes; interpax would add a dependency for these
-few dozen lines. (Issue #20; linear and zero-order-hold inputs belong with the known-input
-work of issue #15.)
+few dozen lines (issue #20).
 """
 
 from __future__ import annotations
@@ -20,11 +27,39 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def spline_coefficients(knots: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Per-segment cubic coefficients ``(m - 1, 4)``: a + b dx + c dx^2 + d dx^3."""
+#: The interpolations of a known profile.
+KINDS = ("cubic", "linear", "previous")
+
+
+def resolve(model, interpolation) -> dict[str, str]:
+    """``{profile: kind}`` for every known profile of `model` (default ``"cubic"``);
+    `ParameterError` for a name that is not a profile of the model or a kind not in
+    `KINDS`."""
+    from ._errors import ParameterError
+    from ._parameters import mapping_argument
+
+    chosen = dict(mapping_argument(interpolation, "interpolation"))
+    for name, kind in chosen.items():
+        if name not in model.profiles:
+            raise ParameterError(f"interpolation: {name!r} is not a known profile of model {model.name!r} "
+                                 f"(profiles: {', '.join(model.profiles) or 'none'})")
+        if kind not in KINDS:
+            raise ParameterError(f"interpolation[{name!r}]: unknown interpolation {kind!r}; use one of "
+                                 f"{', '.join(KINDS)}")
+    return {name: chosen.get(name, "cubic") for name in model.profiles}
+
+
+def spline_coefficients(knots: np.ndarray, values: np.ndarray, kind: str = "cubic") -> np.ndarray:
+    """Per-segment cubic coefficients ``(m - 1, 4)``: a + b dx + c dx^2 + d dx^3, of
+    the interpolation `kind` (`KINDS`)."""
     knots = np.asarray(knots, dtype=float)
     values = np.asarray(values, dtype=float)
     h = np.diff(knots)
+    zeros = np.zeros(len(h))
+    if kind == "previous":
+        return np.stack([values[:-1], zeros, zeros, zeros], axis=1)
+    if kind == "linear":
+        return np.stack([values[:-1], np.diff(values) / h, zeros, zeros], axis=1)
     if len(knots) == 2:
         slope = (values[1] - values[0]) / h[0]
         return np.array([[values[0], slope, 0.0, 0.0]])
@@ -73,7 +108,8 @@ def _solve_tridiagonal(lower, diag, upper, rhs):
     return solution
 
 
-def padded_spline(knots: np.ndarray, values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+def padded_spline(knots: np.ndarray, values: np.ndarray, size: int,
+                  kind: str = "cubic") -> tuple[np.ndarray, np.ndarray]:
     """Knots ``(size,)`` and coefficients ``(size - 1, 4)`` padded past the last knot.
 
     Padding continues as a constant beyond the data, so flights with different
@@ -81,7 +117,7 @@ def padded_spline(knots: np.ndarray, values: np.ndarray, size: int) -> tuple[np.
     profiles are required to cover them.
     """
     knots = np.asarray(knots, dtype=float)
-    coefficients = spline_coefficients(knots, values)
+    coefficients = spline_coefficients(knots, values, kind)
     extra = size - len(knots)
     if extra:
         step = max(1.0, abs(knots[-1] - knots[0]))

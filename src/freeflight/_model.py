@@ -443,3 +443,12 @@ def check_functions(model: Model) -> None:
     if model.density_variant is not None:
         coefficients = model.coefficients + ((DENSITY_GRADIENT,) if DENSITY_GRADIENT not in model.coefficients else ())
         _trace(model, "density variant", model.density_variant, coefficients, model.states, "state")
+
+
+def channel_unit(model: Model, channel: str) -> str:
+    """The unit of a measured channel: the model's unit for the channel, else the unit
+    of the state it observes (``alpha0`` is in deg, so is ``alpha``), else the unit of
+    the state of the same name (channels computed by ``observe``), else ''."""
+    channels = model.channels
+    state = channels.get(channel) if hasattr(channels, "get") else channel
+    return model.units.get(channel) or model.units.get(f"{state}0") or model.units.get(f"{channel}0", "")

@@ -67,6 +67,16 @@ def better_minimum(a_values, a_stderr, a_ssr: float, a_sd: float, b_values, b_ss
         apart = np.abs(np.asarray(a_values) - np.asarray(b_values)) > SAME_MINIMUM * np.asarray(a_stderr)
     return bool(np.any(apart)) and b_ssr - a_ssr > RESOLUTION**2 * min(a_sd, b_sd) ** 2
 
+#: The per-channel relaxation (`freeflight._noise`) has settled once no channel's sigma
+#: changes by more than this fraction of itself between two fits: its effect on the
+#: unknowns is then ~1e-4 of their standard errors. A relaxation that has not settled
+#: after `MAX_RELAXATIONS` fits says so in the result's warnings. A channel's sigma
+#: is never taken below `SIGMA_FLOOR` of its largest measured magnitude (exact data:
+#: the residuals are integration error).
+RELAX_TOLERANCE = 1e-4
+MAX_RELAXATIONS = 20
+SIGMA_FLOOR = 1e-12
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 

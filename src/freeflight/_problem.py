@@ -3,9 +3,10 @@
 A problem is one *member* of the differential corrections (`freeflight._corrections`):
 its residual function::
 
-    r(theta) = measured - observed(theta)      (channel units, every flight, station, channel)
+    r(theta) = (measured - observed(theta)) / sigma      (every flight, station, channel)
 
-with zeros where nothing was measured, and its Jacobian by forward-mode
+with zeros where nothing was measured, sigma the noise model's (`freeflight._noise`;
+1 for the paper's unweighted sum of squares), and its Jacobian by forward-mode
 differentiation through the integrator (the paper's parametric differentiation;
 `freeflight._evaluate`).
 
@@ -43,7 +44,10 @@ from . import _policy as policy
 from ._data import Flights, as_flights
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._evaluate import Evaluation, Member
+from ._interpolate import resolve as resolve_interpolation
 from ._model import Model
+from ._noise import Noise
+from ._noise import resolve as resolve_noise
 from ._parameters import Layout, mapping_argument, parameter_value, split_name
 from ._simulate import FlightArrays, Integrator, stack_flights
 from ._start import default_start
@@ -95,6 +99,8 @@ class Problem:
     layout: Layout
     integrator: Integrator
     data: FlightArrays
+    noise: Noise = Noise("common", {})
+    interpolation: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
     @classmethod
     def build(
@@ -106,25 +112,36 @@ class Problem:
         per_flight: Iterable[str] = (),
         free: Iterable[str] = (),
         integrator: Integrator | None = None,
+        noise=None,
+        interpolation: Mapping[str, str] | None = None,
     ) -> "Problem":
-        """Check `flights` against `model`, resolve the parameter choices.
+        """Check `flights` against `model`, resolve the parameter choices, the noise
+        model (`freeflight._noise.resolve`) and the interpolation of the known
+        profiles (`freeflight._interpolate.resolve`).
 
         Raises `DataError` for data the model cannot use (a value of magnitude
-        `LARGEST` or more among them: `magnitude_problem`) and `ParameterError` for
-        unknown or unusable parameter names, or when every unknown is fixed.
+        `LARGEST` or more among them: `magnitude_problem`; a ``sigma_`` column that
+        does not fit the model) and `ParameterError` for unknown or unusable
+        parameter names, sigmas or interpolations, or when every unknown is fixed.
         """
         flights = as_flights(flights)
-        data = stack_flights(model, flights)
+        interpolation = resolve_interpolation(model, interpolation)
+        data = stack_flights(model, flights, interpolation)
         for flight in flights:
             problem = magnitude_problem(model, flight)
             if problem:
                 raise DataError(problem)
         layout = Layout.build(model, flights.names, fix=fix, per_flight=per_flight, free=free)
         check_free(layout)
-        problem = cls(model, flights, layout, integrator or Integrator(), data)
+        problem = cls(model, flights, layout, integrator or Integrator(), data, Noise("common", {}), interpolation)
         problem._check_counts()
         problem._check_units()
-        return problem
+        return problem.with_noise(resolve_noise(noise, model, flights, len(layout.free)))
+
+    def with_noise(self, noise: Noise) -> "Problem":
+        """This problem weighted by `noise` (the same shapes: no new compilation)."""
+        weight = noise.weights(self.model, self.flights, np.shape(self.data.measured))
+        return dataclasses.replace(self, noise=noise, data=dataclasses.replace(self.data, weight=weight))
 
     # -- checks -------------------------------------------------------------------------
 
@@ -237,7 +254,7 @@ class Problem:
         """Sum of squared residuals at `theta` (inf where an integration fails)."""
         observed = self.observed(theta)
         mask = np.asarray(self.data.mask) > 0
-        r = np.where(mask, np.asarray(self.data.measured) - observed, 0.0)
+        r = np.where(mask, (np.asarray(self.data.measured) - observed) * np.asarray(self.data.weight), 0.0)
         ssr = float(np.sum(r**2))
         return ssr if np.isfinite(ssr) else np.inf
 

@@ -42,6 +42,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from ._model import channel_unit
+
 from ._errors import DataError
 from ._io import check_output, clean_stale, dumps, temporary_name, write_text
 
@@ -56,15 +58,6 @@ DPI = 110
 
 
 # -- units and names ---------------------------------------------------------------------
-
-
-def channel_unit(model, channel: str) -> str:
-    """The unit of a measured channel: the model's unit for the channel, else the unit
-    of the state it observes (``alpha0`` is in deg, so is ``alpha``), else the unit of
-    the state of the same name (channels computed by ``observe``), else ''."""
-    channels = model.channels
-    state = channels.get(channel) if hasattr(channels, "get") else channel
-    return model.units.get(channel) or model.units.get(f"{state}0") or model.units.get(f"{channel}0", "")
 
 
 def _with_unit(label: str, unit: str) -> str:

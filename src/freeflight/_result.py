@@ -2,14 +2,23 @@
 
 Conventions, stated once:
 
-- residual = measured - fitted, in the channels' units (degrees);
-- ``sd`` = sqrt(SSR / (n - p)), n measured values, p free unknowns: the estimate of
-  the measurement noise, and the paper's "standard deviation of the fit";
-- ``sd_per_flight``, ``sd_per_channel``: root mean square of that flight's or
-  channel's residuals (no degrees-of-freedom correction);
+- residual = measured - fitted, in the channels' units (degrees), in `residuals`
+  and `sd_per_channel`; the fit minimises the sum of squares (SSR) of the residuals
+  divided by their sigmas (`freeflight._noise`: 1 for the default ``"common"``
+  noise, so there the SSR is in the channels' units);
+- ``sd`` = sqrt(SSR / (n - p)), n measured values, p free unknowns: with common
+  noise the estimate of the measurement noise and the paper's "standard deviation
+  of the fit"; with per-channel or known sigmas the normalised one (~1 when the
+  sigmas describe the residuals; its square is the reduced chi-square);
+- ``noise``: ``{channel: sigma}`` in the channels' units (estimated or given);
+- ``sd_per_flight``: root mean square of that flight's weighted residuals;
+  ``sd_per_channel``: of that channel's residuals, in its unit (no
+  degrees-of-freedom correction);
 - ``sd_history``: sd at the start and after each accepted correction;
 - standard errors: the square roots of the diagonal of the covariance
-  ``sd^2 (J^T J)^-1`` (J the Jacobian of the residuals at the solution); a parameter
+  ``sd^2 (J^T J)^-1`` (J the Jacobian of the weighted residuals at the solution;
+  ``(J^T J)^-1`` for known sigmas), widened for autocorrelated residuals
+  (`freeflight._statistics`; ``stderr_white`` keeps the white-noise value); a parameter
   in a combination the data cannot determine (rank-deficient J) has ``stderr=None``
   (`freeflight._statistics` computes them, for batches too).
 """
@@ -28,6 +37,7 @@ from . import _statistics
 from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning
 from ._io import provenance
+from ._noise import channel_units
 from ._text import cell, in_length, number
 
 # Pairs correlated above this, with a relative error above `POOR_RELATIVE_ERROR`,
@@ -50,8 +60,11 @@ class Parameter:
     """One resolved parameter of a fit.
 
     ``stderr`` is None for a fixed parameter and for one the data cannot determine
-    (``determined=False``); ``unit`` is the model's unit of it (``Model.units``, in
-    the length unit L of the data), empty where the model gives none.
+    (``determined=False``); it allows for autocorrelated residuals where the fit
+    found them (`freeflight._statistics`), and ``stderr_white`` is the value that
+    assumes independent residuals. ``unit`` is the model's unit of it
+    (``Model.units``, in the length unit L of the data), empty where the model gives
+    none.
     """
 
     name: str
@@ -62,6 +75,7 @@ class Parameter:
     flight: str | None
     determined: bool = True
     unit: str = ""
+    stderr_white: float | None = None
 
     @property
     def relative_error(self) -> float | None:
@@ -116,6 +130,10 @@ class FitResult:
     steps: int = 0
     start: str = "data"
     start_values: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    noise: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    noise_model: str = "common"
+    residual_model: Mapping[str, tuple[int, float]] = dataclasses.field(default_factory=dict)
+    relaxations: int = 0
 
     # -- derived -----------------------------------------------------------------------
 
@@ -168,16 +186,16 @@ class FitResult:
 
     @property
     def residual_vector(self) -> np.ndarray:
-        """The residuals as the fit's one vector (flights x stations x channels,
-        stations padded to the longest flight; 0 where not measured): the rows of
-        `jacobian`."""
+        """The residuals the fit minimises as one vector (divided by their sigmas;
+        flights x stations x channels, stations padded to the longest flight; 0 where
+        not measured): the rows of `jacobian`."""
         shape = np.asarray(self.problem.data.mask).shape
         vector = np.zeros(shape)
         for i, flight in enumerate(self.flights):
             for k, channel in enumerate(self.model.channel_names):
                 values = np.asarray(self.residuals[flight.name][channel])
                 vector[i, : len(values), k] = np.nan_to_num(values)
-        return vector.ravel()
+        return (vector * np.asarray(self.problem.data.weight)).ravel()
 
     def values_of(self, flight: str) -> dict[str, float]:
         """``{base name: value}`` of every coefficient and initial condition as `flight`
@@ -196,7 +214,7 @@ class FitResult:
             self.model, self.values_of(flight), x,
             constants={c: record.constant(c) for c in self.model.constants},
             profiles={p: record.profile(p) for p in self.model.profiles},
-            integrator=self.problem.integrator,
+            integrator=self.problem.integrator, interpolation=self.problem.interpolation,
         )
         return {"x": x, **out}
 
@@ -223,10 +241,15 @@ class FitResult:
             f"{self.iterations} iteration(s), solver {self.solver}, from the "
             f"{'guess' if self.start == 'guess' else 'data-based start'}; {self.message}",
             f"- measured values: {self.n_observations}, free unknowns: {self.n_free}",
-            f"- standard deviation: {number(self.sd, 6)} (history: {', '.join(number(s) for s in self.sd_history)})",
-            f"- per flight: {', '.join(f'{k} {number(v)}' for k, v in self.sd_per_flight.items())}",
-            f"- per channel: {', '.join(f'{k} {number(v)}' for k, v in self.sd_per_channel.items())}",
-            f"- SSR {number(self.ssr, 6)}, AIC {number(self.aic, 6)}, BIC {number(self.bic, 6)}"
+            f"- noise: {self._noise_text(length_unit)}",
+            f"- {'standard deviation' if self.noise_model == 'common' else 'normalised standard deviation'}: "
+            f"{number(self.sd, 6)} (history: {', '.join(number(s) for s in self.sd_history)})",
+            f"- per flight: {', '.join(f'{k} {number(v)}' for k, v in self.sd_per_flight.items())}"
+            + ("" if self.noise_model == "common" else " (normalised)"),
+            f"- per channel: {', '.join(self._channel_text(c, length_unit) for c in self.sd_per_channel)}",
+            (f"- chi-square {number(self.ssr, 6)}, reduced chi-square {number(self.reduced_chi_square, 4)}, "
+             if self.noise_model == "known" else f"- SSR {number(self.ssr, 6)}, ")
+            + f"AIC {number(self.aic, 6)}, BIC {number(self.bic, 6)}"
             + (" (undefined: the fit is exact, zero sum of squares)" if self.ssr == 0 else ""),
             "",
             "| parameter | value | std. error | relative | " + ("unit |" if length_unit else "unit (L: unit of x) |") + " |",
@@ -250,6 +273,39 @@ class FitResult:
         if self.warnings:
             lines += ["", "Warnings:", ""] + [f"- {w}" for w in self.warnings]
         return "\n".join(lines)
+
+    def _noise_text(self, length_unit) -> str:
+        units = channel_units(self.model)
+
+        def level(c):
+            return f"{c} {number(self.noise[c])}" + (f" {in_length(units[c], length_unit)}" if units[c] else "")
+
+        levels = ", ".join(level(c) for c in self.noise)
+        if self.noise_model == "common":
+            return f"common, estimated (one sigma for every channel: the standard deviation)"
+        if self.noise_model == "per-channel":
+            return (f"per channel, estimated by maximum likelihood ({self.relaxations} relaxation(s)): {levels}")
+        return f"known sigmas: {levels}" + (" (root mean square of the per-station sigmas)"
+                                            if self.problem.noise.columns else "")
+
+    def _channel_text(self, channel, length_unit) -> str:
+        unit = channel_units(self.model)[channel]
+        text = f"{channel} {number(self.sd_per_channel[channel])}" + (f" {in_length(unit, length_unit)}" if unit else "")
+        if self.noise_model != "common" and self.noise.get(channel):
+            text += f" ({number(self.sd_per_channel[channel] / self.noise[channel], 3)} sigma)"
+        return text
+
+    @property
+    def chi_square(self) -> float | None:
+        """``sum ((measured - fitted) / sigma)^2`` for known sigmas; None where the fit
+        estimated the noise."""
+        return self.ssr if self.noise_model == "known" else None
+
+    @property
+    def reduced_chi_square(self) -> float:
+        """The minimised sum of squares over the degrees of freedom ``n - p`` (``sd^2``):
+        near 1 when known sigmas describe the residuals."""
+        return self.sd**2
 
     def __str__(self) -> str:
         return self.summary()
@@ -287,12 +343,18 @@ class FitResult:
             "history": list(self.sd_history),
             "n_observations": self.n_observations,
             "n_free": self.n_free,
+            "noise_model": self.noise_model,
+            "noise": dict(self.noise),
+            "relaxations": self.relaxations,
+            "residual_model": {c: {"ar_order": o, "lag1": r} for c, (o, r) in self.residual_model.items()},
             "ssr": self.ssr,
+            "chi_square": self.chi_square,
+            "reduced_chi_square": self.reduced_chi_square,
             "aic": float(self.aic),
             "bic": float(self.bic),
             "parameters": {
-                n: {"value": p.value, "stderr": p.stderr, "fixed": p.fixed, "determined": p.determined,
-                    "unit": p.unit}
+                n: {"value": p.value, "stderr": p.stderr, "stderr_white": p.stderr_white, "fixed": p.fixed,
+                    "determined": p.determined, "unit": p.unit}
                 for n, p in self.parameters.items()
             },
             "start_values": dict(self.start_values),
@@ -356,7 +418,8 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
         raise AssertionError("the starting point integrated; the best iterate must too")
     converged = status == "converged"
     layout = problem.layout
-    stats = _statistics.statistics(residuals, jacobian, problem.n_observations)
+    stats = _statistics.statistics(residuals, jacobian, problem.n_observations, scaled=problem.noise.estimated,
+                                   layout=np.shape(problem.data.mask))
     sd = float(stats.sd)
     covariance = stats.covariance
     undetermined = {n for n, ok in zip(layout.free, stats.determined) if not ok}
@@ -369,12 +432,20 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
             determined = name not in undetermined
             parameters[name] = Parameter(name, float(theta[i]), float(stats.stderr[i]) if determined else None,
                                          False, layout.base[name], layout.flight[name], determined,
-                                         problem.model.units.get(layout.base[name], ""))
+                                         problem.model.units.get(layout.base[name], ""),
+                                         float(stats.stderr_white[i]) if determined else None)
         else:
             parameters[name] = Parameter(name, layout.fixed[name], None, True, layout.base[name], layout.flight[name],
                                          unit=problem.model.units.get(layout.base[name], ""))
     fitted, resid, per_flight, per_channel = _per_flight(problem, residuals)
     messages += _poorly_determined(parameters, covariance, layout.free, undetermined)
+    residual_models = {c: (int(o), float(r)) for c, o, r in zip(problem.model.channel_names, stats.ar_order, stats.lag1)}
+    colored = [f"{c} (AR({o}), lag-1 correlation {r:.2f})" for c, (o, r) in residual_models.items() if o > 0]
+    if colored:
+        ratio = np.nanmax(np.asarray([p.stderr / p.stderr_white for p in parameters.values()
+                                      if p.stderr and p.stderr_white] or [np.nan]))
+        messages.append(f"the residuals are autocorrelated along the stations in {', '.join(colored)}: the standard "
+                        f"errors allow for it (up to {number(ratio, 3)}x the white-noise ones, stderr_white)")
     for message in messages:
         warnings.warn(message, IdentifiabilityWarning, stacklevel=4)
     sd_history = tuple(r.sd for r in records) or (sd,)
@@ -400,6 +471,9 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
         warnings=tuple(messages),
         jacobian=_readonly(jacobian),
         steps=int(outcome.steps),
+        noise=types.MappingProxyType(_noise_levels(problem, float(stats.sd))),
+        noise_model=problem.noise.kind,
+        residual_model=types.MappingProxyType(residual_models),
         start_values=types.MappingProxyType(dict(zip(layout.free, map(float, np.asarray(outcome.start)))))
         if np.all(np.isfinite(np.asarray(outcome.start, dtype=float))) else types.MappingProxyType({}),
     )
@@ -481,10 +555,30 @@ def _poorly_determined(parameters, covariance, names, undetermined):
     return messages
 
 
+def _noise_levels(problem, sd: float) -> dict[str, float]:
+    """``{channel: sigma}`` in the channels' units: the common noise's estimate
+    (`sd`), the per-channel or known sigmas the fit weighed by; for sigmas given per
+    station, their root mean square over the measured stations."""
+    noise, model = problem.noise, problem.model
+    if noise.kind == "common":
+        return dict.fromkeys(model.channel_names, sd)
+    mask = np.asarray(problem.data.mask) > 0
+    weight = np.asarray(problem.data.weight)
+    return {c: float(np.sqrt(np.mean(1.0 / weight[..., k][mask[..., k]] ** 2))) if c in noise.columns
+            else float(noise.sigma[c]) for k, c in enumerate(model.channel_names)}
+
+
+def residuals_in_units(problem, residuals) -> np.ndarray:
+    """The weighted residual vector of `problem` as ``(F, S, C)`` residuals in the
+    channels' units (0 where not measured)."""
+    shape = np.asarray(problem.data.mask).shape
+    return np.asarray(residuals).reshape(shape) / np.asarray(problem.data.weight)
+
+
 def _per_flight(problem, residuals):
     model = problem.model
-    shape = np.asarray(problem.data.mask).shape
-    residuals = residuals.reshape(shape)
+    weighted = np.asarray(residuals).reshape(np.asarray(problem.data.mask).shape)
+    residuals = residuals_in_units(problem, residuals)
     mask = np.asarray(problem.data.mask) > 0
     measured = np.asarray(problem.data.measured)
     fitted, resid, per_flight = {}, {}, {}
@@ -494,7 +588,7 @@ def _per_flight(problem, residuals):
         f = np.where(mask[i, :n], measured[i, :n] - residuals[i, :n], np.nan)
         resid[flight.name] = types.MappingProxyType({c: _readonly(r[:, k]) for k, c in enumerate(model.channel_names)})
         fitted[flight.name] = types.MappingProxyType({c: _readonly(f[:, k]) for k, c in enumerate(model.channel_names)})
-        per_flight[flight.name] = float(np.sqrt(np.nanmean(r**2)))
+        per_flight[flight.name] = float(np.sqrt(np.mean(weighted[i, :n][mask[i, :n]] ** 2)))
     per_channel = {
         c: float(np.sqrt(np.sum(residuals[..., k][mask[..., k]] ** 2) / mask[..., k].sum()))
         for k, c in enumerate(model.channel_names)

@@ -23,6 +23,7 @@ import numpy as np
 
 from ._errors import DataError, ParameterError, SimulationError
 from ._interpolate import evaluate_spline, padded_spline
+from ._interpolate import resolve as resolve_interpolation
 from ._model import Model, check_vector_field_output
 from ._tsit5 import UnrolledTsit5
 
@@ -71,10 +72,14 @@ class FlightArrays(eqx.Module):
     constants: jax.Array  # (F, K) known per-flight constants
     knots: jax.Array  # (F, P, M) profile spline knots
     splines: jax.Array  # (F, P, M - 1, 4) profile spline coefficients
+    weight: jax.Array  # (F, S, C) 1 / sigma of every measured value (`freeflight._noise`), 1.0 unweighted
+    breaks: jax.Array  # (F, B) knots of the profiles interpolated linearly or held: the integration steps to each
 
 
-def stack_flights(model: Model, flights: Sequence) -> FlightArrays:
-    """Check that `flights` carry what `model` needs and stack them into arrays.
+def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, str] | None = None) -> FlightArrays:
+    """Check that `flights` carry what `model` needs and stack them into arrays,
+    each profile interpolated as `interpolation` says (``{profile: kind}``,
+    `freeflight._interpolate.KINDS`; default cubic), every weight 1.
 
     The arrays are NumPy (host side); compiled functions take them as they are.
     Raises `DataError` naming the flight and column for a missing channel or input,
@@ -110,8 +115,23 @@ def stack_flights(model: Model, flights: Sequence) -> FlightArrays:
             _column(model, flight, name, "known constant")
             constants[i, k] = flight.constant(name)
         for p, (profile_x, profile_values) in enumerate(profile_data[i]):
-            knots[i, p], splines[i, p] = padded_spline(profile_x, profile_values, n_knots)
-    return FlightArrays(x, measured, mask, constants, knots, splines)
+            kind = (interpolation or {}).get(model.profiles[p], "cubic")
+            knots[i, p], splines[i, p] = padded_spline(profile_x, profile_values, n_knots, kind)
+    return FlightArrays(x, measured, mask, constants, knots, splines, np.ones_like(measured),
+                        _breaks(model, profile_data, interpolation))
+
+
+def _breaks(model, profile_data, interpolation) -> np.ndarray:
+    """``(F, B)``: every flight's knots of the profiles that are not smooth (linear,
+    held: `freeflight._interpolate`), sorted, padded by repeating the last; B = 0
+    when every profile is cubic."""
+    kinds = interpolation or {}
+    rough = [p for p, name in enumerate(model.profiles) if kinds.get(name, "cubic") != "cubic"]
+    per_flight = [np.unique(np.concatenate([flight[p][0] for p in rough])) if rough else np.zeros(0)
+                  for flight in profile_data]
+    width = max([len(b) for b in per_flight] or [0])
+    return np.array([np.concatenate([b, np.repeat(b[-1:], width - len(b))]) for b in per_flight]).reshape(
+        len(profile_data), width)
 
 
 def _column(model, flight, name, what):
@@ -169,11 +189,24 @@ def blow_up_limit(model: Model, integrator: Integrator, initial):
     return bounded, integrator.blow_up * (1.0 + jnp.max(jnp.where(bounded, jnp.abs(initial), 0.0), axis=-1))
 
 
-def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x, constants, knots, splines):
+def controller(integrator: Integrator, breaks=None, norm=None):
+    """The step-size controller: PID at the integrator's tolerances, stepping to
+    every point of `breaks` (``(B,)``: the knots of profiles that are not smooth,
+    where the vector field has a corner or a jump) when there are any."""
+    options = {} if norm is None else {"norm": norm}
+    pid = diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol, **options)
+    if breaks is None or breaks.shape[-1] == 0:
+        return pid
+    return diffrax.ClipStepSizeController(pid, jump_ts=breaks)
+
+
+def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x, constants, knots, splines,
+                 breaks=None):
     """One flight integrated from x = 0 and observed at stations `x`.
 
     `coefficients` and `initial` are vectors ordered as ``model.coefficients`` and
-    ``model.states``. Returns ``(states (S, n_states), observed (S, C), result)``;
+    ``model.states``; `breaks` the knots of profiles that are not smooth
+    (`controller`). Returns ``(states (S, n_states), observed (S, C), result)``;
     both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
     diffrax's status code.
     """
@@ -191,7 +224,7 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
         dt0=None,
         y0=initial,
         saveat=diffrax.SaveAt(ts=x),
-        stepsize_controller=diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol),
+        stepsize_controller=controller(integrator, breaks),
         adjoint=diffrax.ForwardMode(),
         max_steps=integrator.max_steps,
         event=diffrax.Event(lambda t, y, args, **kwargs: jnp.max(jnp.where(bounded, jnp.abs(y), 0.0)) > limit),
@@ -223,6 +256,7 @@ def simulate(
     constants: Mapping[str, float] | None = None,
     profiles: Mapping[str, tuple] | None = None,
     integrator: Integrator = Integrator(),
+    interpolation: Mapping[str, str] | None = None,
 ) -> dict[str, np.ndarray]:
     """Integrate `model` from x = 0 and return every state and channel at `x`.
 
@@ -235,6 +269,8 @@ def simulate(
     - `constants`: known per-flight constants, e.g. ``{"Ix_Iy": 0.6}``.
     - `profiles`: known profiles as ``{name: (x_knots, values)}``, covering `x`.
     - `integrator`: solver and tolerances.
+    - `interpolation`: ``{profile: "cubic" | "linear" | "previous"}`` (default
+      cubic; `freeflight._interpolate`).
 
     **Returns:** ``{name: array}`` for every state and every channel. Raises
     `SimulationError` if the integration fails.
@@ -253,10 +289,14 @@ def simulate(
     lacking = [n for n in model.constants if n not in constants] + [n for n in model.profiles if n not in profiles]
     if lacking:
         raise DataError(f"simulate {model.name!r}: missing known inputs {', '.join(lacking)}")
+    kinds = resolve_interpolation(model, interpolation)
     width = max([len(profiles[n][0]) for n in model.profiles] or [2])
-    parts = [padded_spline(np.asarray(profiles[n][0]), np.asarray(profiles[n][1]), width) for n in model.profiles]
+    parts = [padded_spline(np.asarray(profiles[n][0]), np.asarray(profiles[n][1]), width, kinds[n])
+             for n in model.profiles]
     knots = np.array([k for k, _ in parts]).reshape(len(parts), width)
     splines = np.array([s for _, s in parts]).reshape(len(parts), width - 1, 4)
+    rough = [n for n in model.profiles if kinds[n] != "cubic"]
+    breaks = np.unique(np.concatenate([np.asarray(profiles[n][0], dtype=float) for n in rough])) if rough else None
     states, observed, result = _solve_flight(
         model,
         integrator,
@@ -266,6 +306,7 @@ def simulate(
         jnp.array([constants[c] for c in model.constants], dtype=float),
         jnp.asarray(knots),
         jnp.asarray(splines),
+        None if breaks is None else jnp.asarray(breaks),
     )
     states, observed = np.asarray(states), np.asarray(observed)
     if not np.all(np.isfinite(states)):

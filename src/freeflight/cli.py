@@ -286,7 +286,29 @@ def _fit_options(args) -> dict:
         "per_flight": tuple(args.per_flight or ()),
         "free": tuple(args.free or ()),
         "guess": _assignments(args.guess, "--guess"),
+        **_noise_options(args),
     }
+
+
+def _noise_options(args) -> dict:
+    """``noise`` and ``interpolation`` of ``--noise`` and ``--interpolation``."""
+    from ._noise import KINDS
+
+    given = list(args.noise or ())
+    if len(given) == 1 and given[0] in KINDS:
+        noise = given[0]
+    elif any(g in KINDS for g in given):
+        raise ParameterError(f"--noise {' '.join(given)}: give one noise model ({', '.join(KINDS)}) or sigmas "
+                             "CHANNEL=SIGMA, not both")
+    else:
+        noise = _assignments(given, "--noise") or None
+    interpolation = {}
+    for pair in args.interpolation or ():
+        name, equals, kind = pair.partition("=")
+        if not equals or not name.strip():
+            raise ParameterError(f"--interpolation {pair!r}: expected PROFILE=KIND")
+        interpolation[name.strip()] = kind.strip()
+    return {"noise": noise, "interpolation": interpolation or None}
 
 
 def _load_inputs(args):
@@ -384,7 +406,8 @@ def _validate(model, flights, options) -> None:
 
     try:
         problem = Problem.build(model, flights, fix=options["fix"], per_flight=options["per_flight"],
-                                free=options["free"])
+                                free=options["free"], noise=options["noise"],
+                                interpolation=options["interpolation"])
     except DataError as error:  # name the file, as the loader's own messages do
         source = flights.source
         raise DataError(f"{source}: {error}" if source and source not in str(error) else str(error)) from None
@@ -459,7 +482,7 @@ def command_batch(args) -> int:
     flights = read_flights(args.data, columns=_renames(args.columns))
     model = load_model(args.model)
     options = {"fix": _assignments(args.fix, "--fix"), "free": tuple(args.free or ()),
-               "guess": _assignments(args.guess, "--guess") or None}
+               "guess": _assignments(args.guess, "--guess") or None, **_noise_options(args)}
     _announce(args, f"fitting {model.name} to each of {len(flights)} flight(s) from {args.data}")
     bar = None if args.quiet else ProgressBar(sys.stderr)
     try:
@@ -574,6 +597,13 @@ def _add_inputs(parser) -> None:
                         help="fit a coefficient the model holds fixed by default (e.g. M of tricyclic)")
     parser.add_argument("--guess", nargs="+", action="extend", metavar="NAME=VALUE",
                         help="starting values: fitted beside the data-based start, the better fit kept")
+    parser.add_argument("--noise", nargs="+", action="extend", metavar="MODEL|CHANNEL=SIGMA",
+                        help="noise model: common (one sigma, estimated), per-channel (one per channel, maximum "
+                        "likelihood), or known sigmas alpha=0.1 beta=0.2 (default: sigma_<channel> columns where "
+                        "every channel has one, else per-channel for several channels, common for one)")
+    parser.add_argument("--interpolation", nargs="+", action="extend", metavar="PROFILE=KIND",
+                        help="interpolation of a known profile: cubic (default), linear or previous (held), "
+                        "e.g. de=linear")
 
 
 def _add_fit_arguments(parser) -> None:

@@ -9,6 +9,7 @@ at the level of the integrator's rtol/atol).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import types
 import warnings
@@ -18,6 +19,7 @@ import jax
 import numpy as np
 
 from .. import _corrections
+from .. import _noise
 from .. import _policy as policy
 from .. import _statistics
 from .._data import as_flights
@@ -77,6 +79,8 @@ def fit_batch(
     progress: Callable[[int, int], None] | None = None,
     shared_steps: bool | None = None,
     rescue: bool = True,
+    noise=None,
+    interpolation: Mapping[str, str] | None = None,
 ) -> BatchResult:
     """Fit `model` to every flight of `flights` independently, in compiled batches.
 
@@ -112,6 +116,9 @@ def fit_batch(
       data-based start (`Problem.start_candidates` without the guess), as `fit`
       does with ``restart=True``; queued behind the others, and the refit replaces
       the first only if it converges. ``info["rescued"]`` counts them.
+    - `noise`, `interpolation`: as in `fit`, for every flight; with
+      ``"per-channel"`` each flight's own sigmas are estimated (its relaxation refits
+      queued through the same program).
 
     **Returns:** a `BatchResult`. Flights that do not converge have NaN `values`
     and their status says why; they never alter the other flights' results. A
@@ -133,8 +140,12 @@ def fit_batch(
     if solver not in policy.SOLVERS:
         raise ParameterError(f"unknown solver {solver!r} for fit_batch; use one of {', '.join(policy.SOLVERS)}")
     policy.check_iterations(max_iterations)
-    plan = _plan(model, n, fix, free, integrator)
+    plan = _plan(model, n, fix, free, integrator, interpolation)
     _check_flights(plan, flights)
+    noise = _noise.resolve(noise, model, flights, len(plan.free_bases))
+    if noise.relax:
+        for flight in flights:
+            _noise._check_per_channel(model, [flight], len(plan.free_bases))
     refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}
     if refused:
         shown = "; ".join(list(refused.values())[:3]) + (f"; ... ({len(refused)} in all)" if len(refused) > 3 else "")
@@ -148,6 +159,7 @@ def fit_batch(
     n_stations = max(f.n_stations for f in flights)
     n_knots = max([len(f.profile(p)[0]) for f in flights for p in model.profiles] or [2])
     stacked = _stacked(plan, flights, n_stations, n_knots)
+    stacked = dataclasses.replace(stacked, weight=noise.weights(model, flights, np.shape(stacked.measured)))
     stations = [stacked.x[i].tobytes() for i in range(n)]
     active = [i for i in range(n) if i not in refused]  # a refused flight joins no queue, shares no steps
     groups = dict(zip(active, _groups([stations[i] for i in active], SHARED_AT_LEAST) if shared_steps is not False
@@ -198,8 +210,53 @@ def fit_batch(
                 break
             starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
         progressed[0] += len(rows)
+    sigma = np.array([[noise.sigma.get(c, 1.0) for c in model.channel_names]] * n)
+    if noise.relax:
+        stacked, sigma = _relax(model, plan, stacked, outcomes, starts, groups, stations, devices, chunk, solver,
+                                int(max_iterations), calls)
     return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
-                   solver, starts, len(calls), refused)
+                   solver, starts, len(calls), refused, noise, sigma)
+
+
+def _relax(model, plan, stacked, outcomes, starts, groups, stations, devices, chunk, solver, max_iterations, calls):
+    """The per-channel relaxation of `freeflight._noise` for every converged flight of
+    a batch, each flight with its own sigmas: rounds of refits (from each flight's
+    solution, through the same queue) until every flight's sigmas settle. Returns the
+    re-weighted stack and the sigmas ``(N, C)``; a flight whose refit does not
+    converge keeps that outcome (its status says so)."""
+    n = len(outcomes)
+    used = np.full((n, len(model.channel_names)), np.nan)
+    for i in range(n):
+        rows = np.asarray(stacked.weight[i])
+        used[i] = [1.0 / rows[0, c] for c in range(rows.shape[1])]
+    for _ in range(policy.MAX_RELAXATIONS):
+        todo, weight = [], np.array(stacked.weight)
+        for i, outcome in outcomes.items():
+            if outcome.status != _corrections.CONVERGED:
+                continue
+            units = np.asarray(outcome.residuals).reshape(weight.shape[1:]) / weight[i]
+            new = _noise.estimate(units[None], np.asarray(stacked.mask[i])[None], np.asarray(stacked.measured[i])[None],
+                                  model.channel_names)
+            old = dict(zip(model.channel_names, used[i]))
+            if not _noise.settled(old, new):
+                todo.append(i)
+                used[i] = [new[c] for c in model.channel_names]
+                weight[i] = np.where(np.asarray(stacked.mask[i]) > 0, 1.0 / used[i], 1.0)
+                starts._fixed_start[i] = np.asarray(outcome.theta, dtype=float)
+        if not todo:
+            break
+        stacked = dataclasses.replace(stacked, weight=weight)
+        for key in sorted({groups[i] for i in todo}, key=lambda k: (k == b"", k)):
+            rows = [i for i in todo if groups[i] == key]
+            shared = key != b"" or len({stations[i] for i in rows}) == 1
+            slots = _slots(-(-len(rows) // len(devices)), chunk)
+            corrections = _corrections.Corrections(Evaluation(model, plan.integrator, shared_steps=shared),
+                                                   policy.attempts(solver)[0], slots=slots,
+                                                   window=max(1, int(WINDOW * slots)), max_steps=max_iterations)
+            results = _corrections.run(corrections, rows, lambda ids: _members(plan, stacked, *starts.of(ids)),
+                                       devices=devices if devices != tuple(jax.devices()[:1]) else None, calls=calls)
+            outcomes.update(results)
+    return stacked, used
 
 
 def _rescue_is_better(rescue, first, stacked, flight: int) -> bool:
@@ -306,7 +363,7 @@ class _Starts:
 
 
 def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts,
-            calls, refused: dict | None = None) -> BatchResult:
+            calls, refused: dict | None = None, noise=None, sigma=None) -> BatchResult:
     """The `BatchResult` of every flight's final `Outcome` (statistics by
     `freeflight._statistics`, as a single fit's)."""
     n = len(names)
@@ -322,11 +379,15 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     started = status != _corrections.START_FAILED
     finite = started & np.all(np.isfinite(residuals), axis=1) & np.all(np.isfinite(jacobian), axis=(1, 2))
     stats = _statistics.statistics(np.where(finite[:, None], residuals, 0.0),
-                                   np.where(finite[:, None, None], jacobian, 0.0), n_obs)
+                                   np.where(finite[:, None, None], jacobian, 0.0), n_obs,
+                                   scaled=noise is None or noise.estimated, layout=(1,) + np.shape(stacked.mask)[1:])
     converged = (status == _corrections.CONVERGED) & finite
     sd = np.where(finite, stats.sd, np.nan)
     values = np.where(converged[:, None], theta, np.nan)
     stderr = np.where(converged[:, None], stats.stderr, np.nan)
+    stderr_white = np.where(converged[:, None], stats.stderr_white, np.nan)
+    if noise is None or noise.kind == "common":
+        sigma = np.repeat(sd[:, None], len(model.channel_names), axis=1)
     covariance = np.where(converged[:, None, None], stats.covariance, np.nan)
     refused = dict(refused or {})
     names_of_status = ["refused" if i in refused else
@@ -347,6 +408,9 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
         steps=_readonly(steps, int),
         sd=_readonly(sd),
         n_observations=_readonly(n_obs, int),
+        stderr_white=_readonly(stderr_white),
+        noise=_readonly(sigma),
+        noise_model="common" if noise is None else noise.kind,
         fixed=types.MappingProxyType({b: _readonly(plan.fixed_values[:, j]) for j, b in enumerate(plan.fixed_bases)}),
         info=types.MappingProxyType({
             "seconds": seconds, "fits_per_second": n / seconds if seconds > 0 else float("nan"),

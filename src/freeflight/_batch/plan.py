@@ -13,6 +13,7 @@ from .._errors import DataError, ParameterError, UnitsWarning
 from .._model import Model
 from .._parameters import Layout, split_name
 from .._evaluate import Member
+from .._interpolate import resolve as resolve_interpolation
 from .._problem import check_free
 from .._simulate import FlightArrays, Integrator, stack_flights
 
@@ -27,12 +28,13 @@ class _Plan:
     fixed_bases: tuple[str, ...]
     fixed_values: np.ndarray  # (N, q)
     integrator: Integrator
+    interpolation: Mapping[str, str] = dataclasses.field(default_factory=dict)  # {profile: kind}
 
 
 _TEMPLATE = "flight"
 
 
-def _plan(model, n_flights, fix, free, integrator) -> _Plan:
+def _plan(model, n_flights, fix, free, integrator, interpolation=None) -> _Plan:
     fix = dict(fix or {})
     for name in fix:
         base, flight = split_name(name)
@@ -47,7 +49,8 @@ def _plan(model, n_flights, fix, free, integrator) -> _Plan:
         value = fix.get(base, layout.fixed[name])
         columns.append(_per_flight_values(value, n_flights, f"fix {base!r}"))
     fixed_values = np.stack(columns, axis=1) if columns else np.zeros((n_flights, 0))
-    return _Plan(model, layout, free_bases, fixed_bases, fixed_values, integrator or Integrator())
+    return _Plan(model, layout, free_bases, fixed_bases, fixed_values, integrator or Integrator(),
+                 resolve_interpolation(model, interpolation))
 
 
 def _per_flight_values(value, n, what) -> np.ndarray:
@@ -95,7 +98,7 @@ def _guess_table(guess, plan: _Plan, names: Sequence[str]) -> np.ndarray:
 
 def _stacked(plan: _Plan, flights, n_stations: int, n_knots: int) -> FlightArrays:
     """Every flight stacked (NumPy), padded to `n_stations` and `n_knots`."""
-    return _pad_data(stack_flights(plan.model, flights), n_stations, n_knots)
+    return _pad_data(stack_flights(plan.model, flights, plan.interpolation), n_stations, n_knots)
 
 
 def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts: np.ndarray,
@@ -104,7 +107,8 @@ def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts:
     `rows` of `stacked`, from `candidates` ``(len(rows), K, p)`` of which the first
     `counts` are real."""
     data = FlightArrays(*(np.asarray(a)[rows][:, None] for a in (stacked.x, stacked.measured, stacked.mask,
-                                                                 stacked.constants, stacked.knots, stacked.splines)))
+                                                                 stacked.constants, stacked.knots, stacked.splines,
+                                                                 stacked.weight, stacked.breaks)))
     n = len(rows)
     slots = (np.asarray(plan.layout.coefficient_slots), np.asarray(plan.layout.initial_slots))
     return Member(np.asarray(candidates, dtype=float), np.asarray(counts), np.asarray(plan.fixed_values[rows]),
@@ -114,12 +118,13 @@ def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts:
 
 def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays:
     """Pad stations (repeating the last, unmeasured) and profile knots to common sizes."""
-    x, measured, mask = (np.asarray(a) for a in (data.x, data.measured, data.mask))
+    x, measured, mask, weight = (np.asarray(a) for a in (data.x, data.measured, data.mask, data.weight))
     extra = n_stations - x.shape[1]
     if extra > 0:
         x = np.concatenate([x, np.repeat(x[:, -1:], extra, axis=1)], axis=1)
-        measured = np.concatenate([measured, np.zeros(measured.shape[:1] + (extra,) + measured.shape[2:])], axis=1)
-        mask = np.concatenate([mask, np.zeros(mask.shape[:1] + (extra,) + mask.shape[2:])], axis=1)
+        padding = np.zeros(measured.shape[:1] + (extra,) + measured.shape[2:])
+        measured, mask = (np.concatenate([a, padding], axis=1) for a in (measured, mask))
+        weight = np.concatenate([weight, padding + 1.0], axis=1)
     knots, splines = np.asarray(data.knots), np.asarray(data.splines)
     extra = n_knots - knots.shape[2]
     if extra > 0:
@@ -130,7 +135,7 @@ def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays
         end = np.zeros(splines.shape[:2] + (extra, 4))
         end[..., 0] = (a + h * (b + h * (c + h * d)))[..., None]  # constant continuation, as `padded_spline`
         splines = np.concatenate([splines, end], axis=2)
-    return FlightArrays(x, measured, mask, np.asarray(data.constants), knots, splines)
+    return FlightArrays(x, measured, mask, np.asarray(data.constants), knots, splines, weight, np.asarray(data.breaks))
 
 
 def _check_flights(plan: _Plan, flights):

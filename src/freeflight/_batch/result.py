@@ -66,8 +66,12 @@ class BatchResult:
     names: ``C1``, ``alpha0``, ...).
 
     - `values`, `stderr` ``(N, p)``: estimates and standard errors
-      (sqrt of the diagonal of ``sd^2 (J^T J)^-1``); NaN for a flight that did not
-      converge, and stderr NaN for a combination its data cannot determine.
+      (sqrt of the diagonal of ``sd^2 (J^T J)^-1``, widened for autocorrelated
+      residuals; `stderr_white` the white-noise value, `freeflight._statistics`); NaN
+      for a flight that did not converge, and stderr NaN for a combination its data
+      cannot determine.
+    - `noise` ``(N, C)``: every flight's sigma of each channel (`noise_model`
+      ``"common"``, ``"per-channel"`` or ``"known"``, as in `fit`).
     - `best` ``(N, p)``: the best iterate of every flight (the start for
       ``"start-failed"``), for diagnosis and restarts.
     - `start` ``(N, p)``: the starting values used.
@@ -75,7 +79,8 @@ class BatchResult:
     - `converged` ``(N,)`` bool, `status` (``"converged"``, ``"max-iterations"``,
       ``"diverged"``, ``"start-failed"``, ...), `iterations` ``(N,)`` (accepted
       corrections), `steps` ``(N,)`` (solver steps, rejected ones included),
-      `sd` ``(N,)`` (sqrt(SSR / (n - p)) at the best iterate, deg), `n_observations`.
+      `sd` ``(N,)`` (sqrt(SSR / (n - p)) at the best iterate, of the weighted
+      residuals: deg for common noise, normalised otherwise), `n_observations`.
     - `fixed`: ``{base: (N,) values}`` of the fixed parameters.
     - `info`: how the batch ran: seconds, ``chunks`` (calls of the compiled
       program, one per window of a queue), ``chunk_size`` (slots per device),
@@ -98,6 +103,9 @@ class BatchResult:
     fixed: Mapping[str, np.ndarray]
     info: Mapping[str, object]
     steps: np.ndarray | None = None
+    stderr_white: np.ndarray | None = None
+    noise: np.ndarray | None = None
+    noise_model: str = "common"
 
     def __len__(self) -> int:
         return len(self.flights)
@@ -145,7 +153,11 @@ class BatchResult:
         ok = self.converged
         if ok.any():
             lines.append(f"- iterations: median {np.median(self.iterations[ok]):.0f}, max {self.iterations[ok].max()}")
-            lines.append(f"- sd (deg): median {np.median(self.sd[ok]):.4g}, max {np.max(self.sd[ok]):.4g}")
+            label = "sd" if self.noise_model == "common" else "normalised sd"
+            lines.append(f"- {label}: median {np.median(self.sd[ok]):.4g}, max {np.max(self.sd[ok]):.4g}")
+            if self.noise is not None and self.noise_model != "common":
+                lines.append(f"- noise ({self.noise_model}), median sigma: " + ", ".join(
+                    f"{c} {number(float(np.median(self.noise[ok, k])))}" for k, c in enumerate(self.model.channel_names)))
             lines += ["", "| parameter | mean | std over flights | median | median stderr |", "|---|---|---|---|---|"]
             for j, base in enumerate(self.free):
                 v, e = self.values[ok, j], self.stderr[ok, j]
@@ -190,11 +202,14 @@ class BatchResult:
                 "n_observations": int(self.n_observations[i]),
                 "values": {b: clean(float(v)) for b, v in zip(self.free, self.values[i])},
                 "stderr": {b: clean(float(v)) for b, v in zip(self.free, self.stderr[i])},
+                "noise": ({c: clean(float(v)) for c, v in zip(self.model.channel_names, self.noise[i])}
+                          if self.noise is not None else None),
                 "best": {b: clean(float(v)) for b, v in zip(self.free, self.best[i])},
                 "fixed": {b: float(v[i]) for b, v in self.fixed.items()},
             })
         info = {k: v for k, v in self.info.items() if isinstance(v, (int, float, str, bool, list, tuple))}
-        return {"model": self.model.name, "free": list(self.free), "n_flights": len(self),
+        return {"model": self.model.name, "free": list(self.free), "noise_model": self.noise_model,
+                "n_flights": len(self),
                 "n_converged": self.n_converged, "info": info, "flights": flights, "provenance": provenance()}
 
     def _repr_markdown_(self) -> str:  # Jupyter shows the summary, not the record

@@ -9,6 +9,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from .._errors import UnitsWarning
+from .._noise import Noise
 from .._problem import Problem
 from .._start import extrapolate_to_origin
 from .plan import _Plan
@@ -21,7 +22,8 @@ def _single_candidates(plan: _Plan, flight, fixed_row, guess_row) -> np.ndarray:
     free = [b for b in plan.free_bases if b in plan.model.held]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UnitsWarning)
-        problem = Problem.build(plan.model, [flight], fix=fix, free=free, integrator=plan.integrator)
+        problem = Problem.build(plan.model, [flight], fix=fix, free=free, integrator=plan.integrator,
+                                noise=Noise("common", {}), interpolation=plan.interpolation)  # starts only
     guess = {b: v for b, v in zip(plan.free_bases, guess_row) if np.isfinite(v)}
     values = problem.start_candidates(guess)  # columns in the problem's order of its free names
     candidates = np.empty((len(values), len(plan.free_bases)))

@@ -66,10 +66,13 @@ class Spec:
     fix: Mapping[str, float]
     per_flight: tuple[str, ...]
     free: tuple[str, ...]
+    noise: object = None  # the base fit's `Noise`, its sigmas fixed: every refit weighs the residuals alike
+    interpolation: Mapping[str, str] | None = None
 
     def problem(self, flights, integrator) -> Problem:
         return Problem.build(self.model, flights, fix=dict(self.fix), per_flight=self.per_flight,
-                             free=self.free, integrator=integrator)
+                             free=self.free, integrator=integrator, noise=self.noise,
+                             interpolation=self.interpolation)
 
     def extend(self, candidate, model) -> "Spec":
         """This spec with `candidate`'s changes, on `model`."""
@@ -86,7 +89,8 @@ class Spec:
             if base in model.held and name not in free:
                 free.append(name)
         fix.update(candidate.fix)
-        return Spec(model, fix, self.per_flight + tuple(candidate.per_flight), tuple(free))
+        return Spec(model, fix, self.per_flight + tuple(candidate.per_flight), tuple(free), self.noise,
+                    {k: v for k, v in (self.interpolation or {}).items() if k in model.profiles})
 
 
 def rule_text(alpha: float) -> str:
@@ -114,13 +118,17 @@ def diagnose(
     max_rounds: int = 5,
     progress=None,
     integrator=None,
+    noise=None,
+    interpolation: Mapping[str, str] | None = None,
 ) -> Diagnosis:
     """Fit `model`, check its residuals, and extend it where the data demand it.
 
     **Arguments:**
 
-    - `model`, `flights`, `fix`, `per_flight`, `free`, `guess`, `integrator`: as for
-      `freeflight.fit`; they define the base fit.
+    - `model`, `flights`, `fix`, `per_flight`, `free`, `guess`, `integrator`,
+      `noise`, `interpolation`: as for `freeflight.fit`; they define the base fit.
+      Every refit weighs the residuals by the base fit's noise (per-channel sigmas
+      estimated once, by the base fit), so their sums of squares compare.
     - `extensions`: names or `Extension` objects to try (default: every registered
       extension that applies; see `freeflight.extensions.names()`).
     - `alpha`: family-wise significance level of each round (Bonferroni over its
@@ -143,11 +151,12 @@ def diagnose(
     model = models.get(model)
     flights = as_flights(flights)
     chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions))
-    spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free))
     # The base fit is `fit`'s own: the same start, solvers and policy.
     base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
-               integrator=integrator)
+               integrator=integrator, noise=noise, interpolation=interpolation)
     problem = base.problem
+    spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free), problem.noise.fixed(problem.noise.sigma),
+                problem.interpolation)
     integrator = problem.integrator
     # One padded width for every refit of the diagnosis: room for two more unknowns.
     width = padded_size(len(problem.free) + 2)
