@@ -83,7 +83,7 @@ def cases():
 def solve(problem, jacobian, solver, starts, max_iterations):
     """Every start (B, p) of one problem its own member, queued through the core on
     every device; ``{"theta", "status", "residuals", "iterations"}`` arrays in order."""
-    corrections = _corrections.Corrections(Evaluation(problem.model, problem.integrator, jacobian=jacobian),
+    corrections = _corrections.Corrections(Evaluation(problem.model, problem.integrator.program, jacobian=jacobian),
                                            strict(solver), slots=8, window=8, max_steps=max_iterations)
     members = [problem.member(s) for s in starts]
     out = _corrections.run(corrections, range(len(starts)), lambda ids: _corrections.stack([members[i] for i in ids]),

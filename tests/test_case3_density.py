@@ -85,7 +85,11 @@ def test_tricyclic_density_recovers_every_coefficient_from_its_own_start(density
         assert result.parameters[name].value == pytest.approx(value, rel=RECOVERY), name
     assert result.sd <= 0.002
     assert result.sd_history[0] > 1.0  # the start is an average, far from the motion
-    assert all(b <= a * (1 + 1e-9) for a, b in zip(result.sd_history, result.sd_history[1:]))
+    # Monotone while above the default integration's resolution (~1e-4 deg); below it
+    # the fit tightens the integration (exact data) and its refits may step up by it.
+    coarse = [sd for sd in result.sd_history if sd > 1e-4]
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(coarse, coarse[1:]))
+    assert result.problem.integrator.rtol < 1e-6 and "refitted at rtol" in " ".join(result.notes)
     assert result.parameters["M"].fixed and result.parameters["M"].value == 0.0
 
 

@@ -67,15 +67,54 @@ def test_white_noise_intervals_cover_and_are_the_white_ones(clean):
     assert same.all(axis=1).mean() >= 0.85
 
 
-def test_colored_noise_intervals_are_widened(clean):
-    """AR(1) noise of lag-1 correlation 0.9: the white-noise intervals cover ~55%;
-    the default stderr (AR model of the residuals, expectation-corrected for what
-    the fit absorbs, sandwich covariance) covers >= 90% (measured 91%: issue #15's
-    93-97% is not yet met; the initial condition alpha0 is the worst, 86%)."""
+def test_colored_noise_intervals_are_widened_for_single_flights(clean):
+    """AR(1) noise of lag-1 correlation 0.9, one flight of 120 stations per fit: the
+    white-noise intervals cover ~55%; the default stderr (an AR model of the
+    residuals by restricted maximum likelihood, sandwich covariance) covers >= 90%
+    (measured 91.5%; the initial condition alpha0 is the worst, 87%: one flight
+    holds few independent samples of so slow a noise)."""
     covered, white, batch = batch_coverage(clean, 0.9)
     assert white < 0.7, white
     assert covered >= 0.90, covered
     assert np.nanmedian(batch.stderr / batch.stderr_white) > 1.5
+
+
+GEMINI_LIKE_STARTS = [(15.0, 0.3), (8.0, -0.2), (12.0, 0.4), (20.0, -0.4)]
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.9])
+def test_intervals_cover_for_four_flight_fits_white_and_colored(rho):
+    """200 fits of four flights (120 stations each) sharing C1..C4, each flight its
+    own initial conditions (12 unknowns; SciPy data, 0.3 deg noise): the nominal
+    95% intervals of the default stderr cover 93-97% of the 2,400 truths, for white
+    noise and for AR(1) noise of lag-1 correlation 0.9 (measured 95.0% and 93.8%;
+    the white-noise stderr: 38% there)."""
+    def truth_of(a0, da0):
+        def rhs(s, y):
+            a, da = y
+            return [da, -(TRUE["C1"] + TRUE["C2"] * a * a) * da - (TRUE["C3"] + TRUE["C4"] * a * a) * a]
+
+        return solve_ivp(rhs, (0, STATIONS[-1]), [a0, da0], t_eval=STATIONS, rtol=1e-11, atol=1e-11).y[0]
+
+    clean = [truth_of(*s) for s in GEMINI_LIKE_STARTS]
+    rng = np.random.default_rng(5)
+    truth = {**{k: TRUE[k] for k in ("C1", "C2", "C3", "C4")},
+             **{f"alpha0[f{j}]": s[0] for j, s in enumerate(GEMINI_LIKE_STARTS)},
+             **{f"dalpha0[f{j}]": s[1] for j, s in enumerate(GEMINI_LIKE_STARTS)}}
+    inside, white = [], []
+    for _ in range(200):
+        noise = ar1(rng, len(clean), len(STATIONS), rho)
+        flights = [ff.Flight(f"f{j}", STATIONS, {"alpha": c + SIGMA * noise[j]}) for j, c in enumerate(clean)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = ff.fit("pitch-cubic", flights)
+        assert result.converged
+        inside += [abs(result.parameters[k].value - v) < 1.96 * result.parameters[k].stderr for k, v in truth.items()]
+        white += [abs(result.parameters[k].value - v) < 1.96 * result.parameters[k].stderr_white
+                  for k, v in truth.items()]
+    assert 0.93 <= np.mean(inside) <= 0.97, np.mean(inside)
+    if rho:
+        assert np.mean(white) < 0.6
 
 
 def tricyclic_flight(seed, sigmas):

@@ -86,9 +86,6 @@ class Corrections:
     def optimistix(self) -> optx.AbstractLeastSquaresSolver:
         return policy.solver(self.solver) if isinstance(self.solver, str) else self.solver
 
-    @property
-    def floor(self) -> float:
-        return policy.NOISE_FLOOR * self.evaluation.integrator.rtol
 
 
 class Slot(eqx.Module):
@@ -220,7 +217,7 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     moved = jnp.any(y_out != y_in) & y_finite
     rejected = jnp.where(moved, 0, slot.rejected + 1)
     gain, used = _floor_gain(residuals, jacobian)
-    floored = finite & (gain <= corrections.floor * 2 * loss)
+    floored = finite & (gain <= policy.NOISE_FLOOR * jnp.min(member.data.tolerance[..., 0]) * 2 * loss)
     stalled = rejected >= policy.STALLED
     # At a stall the input is the last accepted point: how many standard errors away
     # is the minimum still?

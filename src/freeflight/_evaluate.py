@@ -133,7 +133,7 @@ class _Frozen(diffrax.AbstractAdaptiveSolver):
         return jnp.where(ok, y1, jnp.inf), jnp.where(ok, error, 0.0), dense, solver_state, result
 
 
-def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines, breaks):
+def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines, breaks, tolerance):
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
@@ -166,7 +166,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
         dt0=None,
         y0=initial,
         saveat=diffrax.SaveAt(ts=x),
-        stepsize_controller=controller(integrator, jnp.sort(breaks.ravel()), norm=worst_flight),
+        stepsize_controller=controller(jnp.min(tolerance, axis=0), jnp.sort(breaks.ravel()), norm=worst_flight),
         adjoint=diffrax.ForwardMode(),
         max_steps=integrator.max_steps,
         throw=False,
@@ -191,13 +191,13 @@ def _observed(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
     coefficients, initial = local[:, :n_coef], local[:, n_coef:]
     if shared:
         return _solve_shared(model, integrator, coefficients, initial, data.x[0], data.constants, data.knots,
-                             data.splines, data.breaks)
+                             data.splines, data.breaks, data.tolerance)
 
-    def one(c, y0, x, k, kn, sp, br):
-        return solve_flight(model, integrator, c, y0, x, k, kn, sp, br)[1]
+    def one(c, y0, x, k, kn, sp, br, tol):
+        return solve_flight(model, integrator, c, y0, x, k, kn, sp, br, tol)[1]
 
     observed = over_flights(one, coefficients, initial, data.x, data.constants, data.knots, data.splines,
-                            data.breaks)
+                            data.breaks, data.tolerance)
     return observed, jnp.asarray(True)
 
 
@@ -214,14 +214,16 @@ def _flight_jacobians(evaluation: Evaluation, local, data: FlightArrays, shared:
         model, integrator = evaluation.model, evaluation.integrator
         n_coef = len(model.coefficients)
 
-        def one(v, x, constants, knots, splines, breaks):
+        def one(v, x, constants, knots, splines, breaks, tolerance):
             def observed(v):
-                out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines, breaks)[1]
+                out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines, breaks,
+                                   tolerance)[1]
                 return out, out
 
             return jax.jacfwd(observed, has_aux=True)(v)
 
-        jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines, data.breaks)
+        jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines, data.breaks,
+                                          data.tolerance)
         return observed, jacobian, jnp.asarray(True)
     if evaluation.jacobian == "forward":
         def shifted(d):

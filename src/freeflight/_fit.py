@@ -109,6 +109,7 @@ def fit(
         result = _better_start(problem, guessed, data, options)
     if problem.noise.relax:
         result = relax(result, options)
+    result = check_integration(result, options, adjust=integrator is None)
     if on_iteration is not None:
         for record in result.log:
             on_iteration(record)
@@ -147,7 +148,7 @@ def _better_start(problem: Problem, guessed: np.ndarray, data: np.ndarray, optio
         why = f"it converged to a worse fit, sd {fits['guess'].sd:.4g} against {best.sd:.4g}"
     note = f"the fit from the given guess lost to the fit from the data-based start ({why})"
     warnings.warn(note, StartWarning, stacklevel=3)
-    return dataclasses.replace(best, message=f"{note}; {best.message}", warnings=(note, *best.warnings))
+    return dataclasses.replace(best, message=f"{note}; {best.message}", warnings=(note, *best.warnings), notes=(note,))
 
 
 def relax(result: FitResult, options: dict) -> FitResult:
@@ -158,32 +159,110 @@ def relax(result: FitResult, options: dict) -> FitResult:
     refits, or whose refit does not converge, says so in the result's warnings.
     The result's log and sd history run through every refit (each refit's weights
     are new, so the sd may step up where one begins)."""
-    first = result
     noise = result.problem.noise
     data = result.problem.data
-    note, log, steps = None, list(result.log), result.steps
+    note, caught = None, []
     for count in range(1, policy.MAX_RELAXATIONS + 1):
         sigma = _noise.estimate(residuals_in_units(result.problem, result.residual_vector), data.mask, data.measured,
                                 result.model.channel_names)
         if _noise.settled(noise.sigma, sigma):
             break
         noise = dataclasses.replace(noise, sigma=sigma)
-        result = solve(result.problem.with_noise(noise), result.free_values, **options)
-        log += [dataclasses.replace(r, iteration=len(log) + i) for i, r in enumerate(result.log[1:])]
-        steps += result.steps
-        result = dataclasses.replace(result, relaxations=count)
+        refit, caught = _quiet(result.problem.with_noise(noise), result.free_values, options)
+        result = _continued(result, refit, relaxations=count)
         if not result.converged:
             note = f"the per-channel noise relaxation stopped: refit {count} did not converge ({result.status})"
             break
     else:
         note = (f"the per-channel noise did not settle in {policy.MAX_RELAXATIONS} refits (sigmas still changing by "
                 f"more than {policy.RELAX_TOLERANCE:g})")
-    result = dataclasses.replace(result, start=first.start, start_values=first.start_values, log=tuple(log),
-                                 sd_history=tuple(r.sd for r in log), iterations=len(log) - 1, steps=steps)
-    if note:
-        warnings.warn(note, FreeflightWarning, stacklevel=3)
-        result = dataclasses.replace(result, warnings=(*result.warnings, note))
+    _replay(caught)
+    return _noted(result, note) if note else result
+
+
+def check_integration(result: FitResult, options: dict, *, adjust: bool) -> FitResult:
+    """`result`, its integration checked at the solution: refitted from it at
+    tolerances `policy.TIGHTER` times smaller (the same compiled program: the
+    tolerances are data), the fitted channels may move by at most
+    `policy.INTEGRATION_SHARE` of their sigmas (`result.noise`). Where they move
+    more, with `adjust` (the default integrator) the finer fit is kept and checked
+    again (at most `policy.TIGHTENINGS` times), and a warning says so; without it
+    (the user's integrator) the result stays and a warning says how far off its
+    integration is. A result that did not converge is returned as it is."""
+    if not result.converged:
+        return result
+    kept = []
+    for _ in range(policy.TIGHTENINGS if adjust else 1):
+        coarse = result.problem.integrator
+        if min(coarse.rtol, coarse.atol) <= policy.FINEST_TOLERANCE:
+            break
+        finer = dataclasses.replace(coarse, rtol=max(coarse.rtol / policy.TIGHTER, policy.FINEST_TOLERANCE),
+                                    atol=max(coarse.atol / policy.TIGHTER, policy.FINEST_TOLERANCE))
+        try:
+            refit, caught = _quiet(result.problem.with_integrator(finer), result.free_values, options)
+        except FitError:
+            break
+        moved, channel = _largest_move(result, refit) if refit.converged else (0.0, "")
+        if moved <= policy.INTEGRATION_SHARE:
+            break
+        where = (f"the integration at rtol {coarse.rtol:g}, atol {coarse.atol:g} moves the fitted {channel} by "
+                 f"{moved:.2g} of its sigma (more than {policy.INTEGRATION_SHARE:g})")
+        if not adjust:
+            result = _noted(result, f"{where}: tighten the integrator (e.g. Integrator(rtol={finer.rtol:g}, "
+                                    f"atol={finer.atol:g}))")
+            break
+        result, kept = _continued(result, refit), caught
+        result = _noted(result, f"{where}; refitted at rtol {finer.rtol:g}, atol {finer.atol:g}")
+    _replay(kept)
     return result
+
+
+def _quiet(problem: Problem, start, options: dict):
+    """``(solve(problem, start), its warnings)``: a refit's warnings are kept, not
+    shown, until the caller knows which refit it keeps (`_replay`)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        refit = solve(problem, start, **options)
+    return refit, caught
+
+
+def _replay(caught) -> None:
+    """Show the warnings `_quiet` kept."""
+    for warning in caught:
+        warnings.warn(warning.message, warning.category, stacklevel=4)
+
+
+def _largest_move(a: FitResult, b: FitResult) -> tuple[float, str]:
+    """The largest change of a fitted channel between fits `a` and `b`, in units of
+    the channel's sigma in `a`, and that channel."""
+    worst, channel = 0.0, ""
+    for name, fitted in a.fitted.items():
+        for c, values in fitted.items():
+            sigma = a.noise.get(c) or 0.0
+            change = float(np.nanmax(np.abs(np.asarray(values) - np.asarray(b.fitted[name][c])), initial=0.0))
+            moved = change / sigma if sigma > 0 else (np.inf if change > 0 else 0.0)
+            if moved > worst:
+                worst, channel = moved, c
+    return worst, channel
+
+
+def _continued(first: FitResult, refit: FitResult, **fields) -> FitResult:
+    """`refit` (a fit from `first`'s solution) carrying `first`'s start, log and
+    counts on: the log and sd history run through both (the refit's start is
+    `first`'s end)."""
+    log = list(first.log) + [dataclasses.replace(r, iteration=len(first.log) + i) for i, r in enumerate(refit.log[1:])]
+    fields = {"relaxations": first.relaxations, **fields}
+    return dataclasses.replace(refit, start=first.start, start_values=first.start_values, log=tuple(log),
+                               sd_history=tuple(r.sd for r in log), iterations=len(log) - 1,
+                               steps=first.steps + refit.steps, warnings=(*first.notes, *refit.warnings),
+                               notes=first.notes, **fields)
+
+
+def _noted(result: FitResult, note: str) -> FitResult:
+    """`result` with `note` among its warnings (and warned)."""
+    warnings.warn(note, FreeflightWarning, stacklevel=4)
+    return dataclasses.replace(result, warnings=tuple(dict.fromkeys((*result.warnings, note))),
+                               notes=(*result.notes, note))
 
 
 def _better(a: FitResult, b: FitResult) -> bool:

@@ -77,6 +77,15 @@ RELAX_TOLERANCE = 1e-4
 MAX_RELAXATIONS = 20
 SIGMA_FLOOR = 1e-12
 
+#: The integration is accurate enough when refitting at tolerances `TIGHTER` times
+#: smaller moves no fitted channel by more than `INTEGRATION_SHARE` of its sigma
+#: (`fit` checks every fit at the solution; with the default integrator it tightens
+#: and refits, at most `TIGHTENINGS` times, never below `FINEST_TOLERANCE`).
+INTEGRATION_SHARE = 0.01
+TIGHTER = 100.0
+TIGHTENINGS = 2
+FINEST_TOLERANCE = 1e-12
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 

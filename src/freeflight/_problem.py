@@ -126,17 +126,24 @@ class Problem:
         """
         flights = as_flights(flights)
         interpolation = resolve_interpolation(model, interpolation)
-        data = stack_flights(model, flights, interpolation)
+        integrator = integrator or Integrator()
+        data = stack_flights(model, flights, interpolation, integrator)
         for flight in flights:
             problem = magnitude_problem(model, flight)
             if problem:
                 raise DataError(problem)
         layout = Layout.build(model, flights.names, fix=fix, per_flight=per_flight, free=free)
         check_free(layout)
-        problem = cls(model, flights, layout, integrator or Integrator(), data, Noise("common", {}), interpolation)
+        problem = cls(model, flights, layout, integrator, data, Noise("common", {}), interpolation)
         problem._check_counts()
         problem._check_units()
         return problem.with_noise(resolve_noise(noise, model, flights, len(layout.free)))
+
+    def with_integrator(self, integrator: Integrator) -> "Problem":
+        """This problem integrated by `integrator` (other tolerances alone: no new
+        compilation)."""
+        tolerance = np.tile(integrator.tolerance, (len(self.flights), 1))
+        return dataclasses.replace(self, integrator=integrator, data=dataclasses.replace(self.data, tolerance=tolerance))
 
     def with_noise(self, noise: Noise) -> "Problem":
         """This problem weighted by `noise` (the same shapes: no new compilation)."""
@@ -263,7 +270,7 @@ class Problem:
     @property
     def evaluation(self) -> Evaluation:
         """How the corrections evaluate this problem (model and integration)."""
-        return Evaluation(self.model, self.integrator)
+        return Evaluation(self.model, self.integrator.program)
 
     def member(self, candidates) -> Member:
         """This problem as a member of the corrections, from `candidates` ``(K, p)``

@@ -134,6 +134,7 @@ class FitResult:
     noise_model: str = "common"
     residual_model: Mapping[str, tuple[int, float]] = dataclasses.field(default_factory=dict)
     relaxations: int = 0
+    notes: tuple[str, ...] = ()  # what the fitting did and said (a start set aside, a tightened integration), among `warnings`
 
     # -- derived -----------------------------------------------------------------------
 
@@ -442,10 +443,11 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     residual_models = {c: (int(o), float(r)) for c, o, r in zip(problem.model.channel_names, stats.ar_order, stats.lag1)}
     colored = [f"{c} (AR({o}), lag-1 correlation {r:.2f})" for c, (o, r) in residual_models.items() if o > 0]
     if colored:
-        ratio = np.nanmax(np.asarray([p.stderr / p.stderr_white for p in parameters.values()
-                                      if p.stderr and p.stderr_white] or [np.nan]))
+        ratios = np.asarray([p.stderr / p.stderr_white for p in parameters.values() if p.stderr and p.stderr_white]
+                            or [np.nan])
         messages.append(f"the residuals are autocorrelated along the stations in {', '.join(colored)}: the standard "
-                        f"errors allow for it (up to {number(ratio, 3)}x the white-noise ones, stderr_white)")
+                        f"errors allow for it ({number(np.nanmin(ratios), 3)} to {number(np.nanmax(ratios), 3)} "
+                        "times the white-noise ones, stderr_white)")
     for message in messages:
         warnings.warn(message, IdentifiabilityWarning, stacklevel=4)
     sd_history = tuple(r.sd for r in records) or (sd,)

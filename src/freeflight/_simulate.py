@@ -58,6 +58,18 @@ class Integrator:
     max_steps: int = 4096
     blow_up: float = 100.0
 
+    @property
+    def tolerance(self) -> np.ndarray:
+        """``(rtol, atol)``: data of a compiled program (`FlightArrays.tolerance`),
+        so that tightening them compiles nothing new."""
+        return np.array([self.rtol, self.atol], dtype=float)
+
+    @property
+    def program(self) -> "Integrator":
+        """This integrator as compiled programs hold it: without its tolerances,
+        which arrive as data."""
+        return dataclasses.replace(self, rtol=0.0, atol=0.0)
+
 
 class FlightArrays(eqx.Module):
     """Flights stacked for one compiled call; every array has leading axis = flight.
@@ -74,12 +86,15 @@ class FlightArrays(eqx.Module):
     splines: jax.Array  # (F, P, M - 1, 4) profile spline coefficients
     weight: jax.Array  # (F, S, C) 1 / sigma of every measured value (`freeflight._noise`), 1.0 unweighted
     breaks: jax.Array  # (F, B) knots of the profiles interpolated linearly or held: the integration steps to each
+    tolerance: jax.Array  # (F, 2) the integration's rtol and atol (`Integrator.tolerance`)
 
 
-def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, str] | None = None) -> FlightArrays:
+def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, str] | None = None,
+                  integrator: Integrator | None = None) -> FlightArrays:
     """Check that `flights` carry what `model` needs and stack them into arrays,
     each profile interpolated as `interpolation` says (``{profile: kind}``,
-    `freeflight._interpolate.KINDS`; default cubic), every weight 1.
+    `freeflight._interpolate.KINDS`; default cubic), every weight 1, the
+    tolerances `integrator`'s (default `Integrator()`).
 
     The arrays are NumPy (host side); compiled functions take them as they are.
     Raises `DataError` naming the flight and column for a missing channel or input,
@@ -118,7 +133,8 @@ def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, s
             kind = (interpolation or {}).get(model.profiles[p], "cubic")
             knots[i, p], splines[i, p] = padded_spline(profile_x, profile_values, n_knots, kind)
     return FlightArrays(x, measured, mask, constants, knots, splines, np.ones_like(measured),
-                        _breaks(model, profile_data, interpolation))
+                        _breaks(model, profile_data, interpolation),
+                        np.tile((integrator or Integrator()).tolerance, (len(flights), 1)))
 
 
 def _breaks(model, profile_data, interpolation) -> np.ndarray:
@@ -189,24 +205,24 @@ def blow_up_limit(model: Model, integrator: Integrator, initial):
     return bounded, integrator.blow_up * (1.0 + jnp.max(jnp.where(bounded, jnp.abs(initial), 0.0), axis=-1))
 
 
-def controller(integrator: Integrator, breaks=None, norm=None):
-    """The step-size controller: PID at the integrator's tolerances, stepping to
-    every point of `breaks` (``(B,)``: the knots of profiles that are not smooth,
+def controller(tolerance, breaks=None, norm=None):
+    """The step-size controller: PID at `tolerance` ``(rtol, atol)`` (traced), stepping
+    to every point of `breaks` (``(B,)``: the knots of profiles that are not smooth,
     where the vector field has a corner or a jump) when there are any."""
     options = {} if norm is None else {"norm": norm}
-    pid = diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol, **options)
+    pid = diffrax.PIDController(rtol=tolerance[0], atol=tolerance[1], **options)
     if breaks is None or breaks.shape[-1] == 0:
         return pid
     return diffrax.ClipStepSizeController(pid, jump_ts=breaks)
 
 
 def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x, constants, knots, splines,
-                 breaks=None):
+                 breaks=None, tolerance=None):
     """One flight integrated from x = 0 and observed at stations `x`.
 
     `coefficients` and `initial` are vectors ordered as ``model.coefficients`` and
     ``model.states``; `breaks` the knots of profiles that are not smooth
-    (`controller`). Returns ``(states (S, n_states), observed (S, C), result)``;
+    (`controller`); `tolerance` ``(rtol, atol)`` (default the integrator's). Returns ``(states (S, n_states), observed (S, C), result)``;
     both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
     diffrax's status code.
     """
@@ -224,7 +240,7 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
         dt0=None,
         y0=initial,
         saveat=diffrax.SaveAt(ts=x),
-        stepsize_controller=controller(integrator, breaks),
+        stepsize_controller=controller(integrator.tolerance if tolerance is None else tolerance, breaks),
         adjoint=diffrax.ForwardMode(),
         max_steps=integrator.max_steps,
         event=diffrax.Event(lambda t, y, args, **kwargs: jnp.max(jnp.where(bounded, jnp.abs(y), 0.0)) > limit),

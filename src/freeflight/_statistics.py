@@ -23,18 +23,18 @@ error, turbulence, tracking filters); the white-noise covariance then understate
 the uncertainty (AR(1) noise of lag-1 correlation 0.9 at 120 stations: 2.3x). Given
 the residuals' layout (flights, stations, channels), each channel's residuals are
 described by an autoregressive model along the stations (lag = one station, pooled
-over the flights; Yule-Walker by Levinson-Durbin, order 0..`MAX_AR_ORDER` chosen by
-BIC), and the covariance becomes the sandwich
+over the flights): its order 0..`MAX_AR_ORDER` chosen by BIC (Yule-Walker), its
+parameters by restricted maximum likelihood given the fit (`residual_autocovariance`:
+a fit absorbs part of the noise, which the residuals alone understate), and the
+covariance becomes the sandwich
 
-    C = (J^T J)^-1  [sum over flights and channels of  J_fc^T R_c J_fc]  (J^T J)^-1
+    C = (J^T J)^-1  [sum over flights and channels of  J_fc^T Sigma_c J_fc]  (J^T J)^-1
 
-with ``R_c`` the residual covariance of channel c between stations (the AR model's
-autocorrelation times the channel's variance ``gamma_c(0) n / (n - p)``; 1 for known
-sigmas): the correction of Morelli & Klein (1997; SIDPAC's ``m_colores``) with the
-residual autocorrelation from a fitted AR model instead of the raw sample one (which
-the fit itself biases at the motion's own frequencies). Where every channel's order
-is 0 (white residuals), ``stderr`` is the white-noise value; ``stderr_white`` always
-is.
+with ``Sigma_c`` channel c's residual covariance between stations (the AR model's;
+for known sigmas its correlation only): the correction of Morelli & Klein (1997;
+SIDPAC's ``m_colores``) with the residual autocorrelation of a fitted model instead
+of the raw sample one. Where every channel's order is 0 (white residuals),
+``stderr`` is the white-noise value; ``stderr_white`` always is.
 """
 
 from __future__ import annotations
@@ -212,25 +212,6 @@ def _levinson(gamma, top):
     return phi, innovation
 
 
-def _ar_autocovariance(gamma, order, n_stations):
-    """The autocovariance at lags 0..L ``(..., L + 1, C)`` of the AR model of each
-    channel's `order` fitted to ``gamma`` (lags 0..top): ``gamma`` up to the order, the
-    model's recursion beyond, until it falls below `NEGLIGIBLE_CORRELATION`."""
-    top = gamma.shape[-2] - 1
-    phi, _ = _levinson(gamma, top)
-    chosen = np.take_along_axis(phi, order[..., None, None, :], axis=-3)[..., 0, 1:, :]  # (..., top, C)
-    rho = gamma / np.where(gamma[..., :1, :] > 0, gamma[..., :1, :], 1.0)
-    sequence = [np.ones(order.shape)]
-    for k in range(1, n_stations):
-        value = sum(chosen[..., i - 1, :] * sequence[k - i] for i in range(1, min(k, top) + 1))  # phi_i = 0 past the order
-        if k <= top:
-            value = np.where(k <= order, rho[..., k, :], value)
-        sequence.append(np.where(order > 0, value, 0.0))
-        if k >= top and np.all(np.abs(np.stack(sequence[-max(top, 1):])) < NEGLIGIBLE_CORRELATION):
-            break
-    return np.stack(sequence, axis=-2) * gamma[..., :1, :]
-
-
 def _toeplitz_apply(autocovariance, a, mask):
     """``Sigma a`` for ``a`` ``(..., F, S, C, k)``, Sigma the block-Toeplitz residual
     covariance of every flight and channel (`autocovariance` ``(..., L + 1, C)``),
@@ -244,40 +225,121 @@ def _toeplitz_apply(autocovariance, a, mask):
     return out * mask[..., None]
 
 
-def residual_autocovariance(r, mask, basis, order, iterations: int = 30):
+def residual_autocovariance(r, mask, basis, order):
     """Each channel's residual autocovariance at lags 0..L ``(..., L + 1, C)``: the
-    AR model of `order` whose *expected* sample autocovariances of the fit's
-    residuals equal the observed ones at lags 0..order.
+    AR model of `order` (``(..., C)``) of restricted maximum likelihood (REML) given
+    the fit.
 
-    The residuals are ``M e``, ``M = I - Q Q^T`` (`basis` Q ``(..., F, S, C, k)``:
-    the Jacobian's column span), so a fit absorbs part of the noise: at lag-1
-    correlation 0.9 and 120 stations the raw estimates came out at 0.79 and 0.61 of
-    the variance. ``E[sample autocovariance at lag k] = tr(L_k M Sigma M) / n`` (L_k:
-    pairs k stations apart) is matched by fixed-point iteration on the model's
-    autocovariances, each step refitting the AR model (Yule-Walker)."""
-    top = int(min(MAX_AR_ORDER, max(r.shape[-2] - 2, 0)))
-    count = np.maximum(np.sum(mask, axis=(-3, -2)), 1).astype(float)[..., None, :]
-    pairs = np.stack([_pair_sums(mask * 1.0, mask * 1.0, k, -2) for k in range(top + 1)], axis=-2)
-    observed = np.stack([_pair_sums(r, r, k, -2) for k in range(top + 1)], axis=-2) / count
-    model = observed.copy()
-    for _ in range(iterations):
-        sequence = _ar_autocovariance(model, order, r.shape[-2])
-        lags = np.zeros(model.shape)
-        width = min(sequence.shape[-2], top + 1)
-        lags[..., :width, :] = sequence[..., :width, :]
-        y = _toeplitz_apply(sequence, basis, mask)  # Sigma Q
-        b = np.einsum("...fsck,...fscl->...kl", basis, y)  # Q^T Sigma Q
-        qb = np.einsum("...fsck,...kl->...fscl", basis, b)  # Q B
-        expected = np.stack([pairs[..., k, :] * lags[..., k, :]
-                             - np.sum(_pair_sums(y, basis, k, -3) + _pair_sums(basis, y, k, -3), axis=-1)
-                             + np.sum(_pair_sums(qb, basis, k, -3), axis=-1)
-                             for k in range(top + 1)], axis=-2) / count
-        step = (observed - expected) * count / np.maximum(pairs, 1.0)
-        model = lags + step
-        model[..., 0, :] = np.maximum(model[..., 0, :], 1e-12 * np.maximum(observed[..., 0, :], 1e-300))
-        if np.all(np.abs(step) <= 1e-6 * model[..., :1, :]):
-            break
-    return _ar_autocovariance(model, order, r.shape[-2])
+    The residuals are ``M e``, ``M = I - Q Q^T`` (`basis` Q ``(..., F, S, C, k)``: the
+    Jacobian's column span), so a fit absorbs part of the noise: at lag-1
+    correlation 0.9 and 120 stations, Yule-Walker on the residuals gave 0.79 and
+    0.61 of the variance. REML maximises the likelihood of the residuals' part
+    orthogonal to the columns, ``-(log|Sigma| + log|Q^T Sigma^-1 Q| + r^T P r)``, P
+    the projection of the generalised least squares (Patterson & Thompson 1971),
+    with each channel's AR model in its standard deviation and reflection
+    coefficients (stationary by construction) and Sigma^-1/2 the exact AR
+    prediction-error filter along each flight's measured stations. One small
+    optimisation per fit (scipy's L-BFGS-B, from Yule-Walker)."""
+    batch = r.shape[:-3]
+    out = [None] * int(np.prod(batch, dtype=int))
+    for i, index in enumerate(np.ndindex(*batch)):
+        out[i] = _reml(r[index], mask[index], basis[index], order[index])
+    width = max(a.shape[0] for a in out)
+    padded = np.stack([np.concatenate([a, np.zeros((width - a.shape[0],) + a.shape[1:])]) for a in out])
+    return padded.reshape(batch + padded.shape[1:])
+
+
+def _reflected(kappa):
+    """Levinson-Durbin from reflection coefficients ``(p,)``: the predictor ``phi
+    (p + 1, p + 1)`` of every order and the relative innovation variances ``(p + 1,)``."""
+    p = len(kappa)
+    phi, innovation = np.zeros((p + 1, p + 1)), np.ones(p + 1)
+    for k in range(1, p + 1):
+        phi[k, 1:k] = phi[k - 1, 1:k] - kappa[k - 1] * phi[k - 1, k - 1:0:-1]
+        phi[k, k] = kappa[k - 1]
+        innovation[k] = innovation[k - 1] * (1 - kappa[k - 1] ** 2)
+    return phi, innovation
+
+
+def _whitened(x, phi, innovation, sigma):
+    """``(Sigma^-1/2 x, log|Sigma|)`` for ``x`` ``(L, m)`` consecutive values of a
+    stationary AR series (the exact prediction-error decomposition)."""
+    p, n = phi.shape[0] - 1, x.shape[0]
+    out, logdet = np.empty_like(x), 0.0
+    for t in range(min(p, n)):
+        predicted = phi[t, 1:t + 1] @ x[t - 1::-1][:t] if t else 0.0
+        out[t] = (x[t] - predicted) / (sigma * np.sqrt(innovation[t]))
+        logdet += 2 * np.log(sigma) + np.log(innovation[t])
+    if n > p:
+        predicted = sum(phi[p, j] * x[p - j: n - j] for j in range(1, p + 1)) if p else 0.0
+        out[p:] = (x[p:] - predicted) / (sigma * np.sqrt(innovation[p]))
+        logdet += (n - p) * (2 * np.log(sigma) + np.log(innovation[p]))
+    return out, logdet
+
+
+def _reml(r, mask, basis, order):
+    """`residual_autocovariance` of one fit: r, mask ``(F, S, C)``, basis ``(F, S, C,
+    k)``, order ``(C,)``; returns ``(L + 1, C)``."""
+    from scipy.optimize import minimize
+
+    n_flights, n_stations, n_channels = r.shape
+    series = [(f, c, np.flatnonzero(mask[f, :, c])) for f in range(n_flights) for c in range(n_channels)]
+    series = [(f, c, idx) for f, c, idx in series if idx.size]
+    if not series:
+        return np.zeros((1, n_channels))
+    data = [np.concatenate([r[f, idx, c][:, None], basis[f, idx, c, :]], axis=1) for f, c, idx in series]
+    start = []
+    for c in range(n_channels):
+        values = r[..., c][mask[..., c]]
+        start.append(np.log(max(float(np.sqrt(np.mean(values**2))) if values.size else 1.0, 1e-300)))
+        if order[c]:
+            gamma = np.array([_pair_sums(r[..., c:c + 1], r[..., c:c + 1], k, -2)[0] for k in range(order[c] + 1)])
+            phi, _ = _levinson(gamma[:, None], int(order[c]))
+            start += list(np.arctanh(np.clip([phi[k, k, 0] for k in range(1, order[c] + 1)], -0.99, 0.99)))
+
+    def unpack(theta):
+        models, i = [], 0
+        for c in range(n_channels):
+            models.append((float(np.exp(np.clip(theta[i], -700, 700))), np.tanh(theta[i + 1: i + 1 + order[c]])))
+            i += 1 + int(order[c])
+        return models
+
+    def objective(theta):
+        models = unpack(theta)
+        filters = [_reflected(kappa) for _, kappa in models]
+        parts, logdet = [], 0.0
+        for (f, c, _), x in zip(series, data):
+            w, contribution = _whitened(x, *filters[c], models[c][0])
+            parts.append(w)
+            logdet += contribution
+        w = np.concatenate(parts)
+        q, triangle = np.linalg.qr(w[:, 1:])
+        projected = q.T @ w[:, 0]
+        kept = np.abs(np.diagonal(triangle)) > 1e-300
+        return (logdet + 2 * np.sum(np.log(np.abs(np.diagonal(triangle))[kept]))
+                + w[:, 0] @ w[:, 0] - projected @ projected)
+
+    start = np.clip(np.nan_to_num(np.array(start)), -700, 700)
+    with np.errstate(all="ignore"):
+        try:
+            solution = minimize(objective, start, method="L-BFGS-B").x
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            solution = start
+    models = unpack(solution if np.all(np.isfinite(solution)) else start)
+    columns = []
+    for sigma, kappa in models:
+        phi, innovation = _reflected(kappa)
+        p, rho = len(kappa), [1.0]
+        for k in range(1, n_stations):
+            if k <= p:  # the autocorrelations of the reflections (Levinson-Durbin run backwards)
+                rho.append(kappa[k - 1] * innovation[k - 1] + sum(phi[k - 1, j] * rho[k - j] for j in range(1, k)))
+            else:
+                rho.append(sum(phi[p, j] * rho[k - j] for j in range(1, p + 1)) if p else 0.0)
+            if k >= p and all(abs(v) < NEGLIGIBLE_CORRELATION for v in rho[-max(p, 1):]):
+                break
+        columns.append(np.array(rho) * sigma**2)
+    width = max(len(col) for col in columns)
+    return np.stack([np.concatenate([col, np.zeros(width - len(col))]) for col in columns], axis=-1)
 
 
 def toeplitz_gram(jacobian, autocovariance):

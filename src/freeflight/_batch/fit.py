@@ -179,7 +179,7 @@ def fit_batch(
         window = max(1, int(WINDOW * slots))
         queue = rows
         for attempt in policy.attempts(solver):
-            corrections = _corrections.Corrections(Evaluation(model, plan.integrator, shared_steps=shared), attempt,
+            corrections = _corrections.Corrections(Evaluation(model, plan.integrator.program, shared_steps=shared), attempt,
                                                    slots=slots, window=window, max_steps=int(max_iterations))
 
             def follow_up(ids, outcome):
@@ -250,7 +250,7 @@ def _relax(model, plan, stacked, outcomes, starts, groups, stations, devices, ch
             rows = [i for i in todo if groups[i] == key]
             shared = key != b"" or len({stations[i] for i in rows}) == 1
             slots = _slots(-(-len(rows) // len(devices)), chunk)
-            corrections = _corrections.Corrections(Evaluation(model, plan.integrator, shared_steps=shared),
+            corrections = _corrections.Corrections(Evaluation(model, plan.integrator.program, shared_steps=shared),
                                                    policy.attempts(solver)[0], slots=slots,
                                                    window=max(1, int(WINDOW * slots)), max_steps=max_iterations)
             results = _corrections.run(corrections, rows, lambda ids: _members(plan, stacked, *starts.of(ids)),

@@ -98,7 +98,7 @@ def _guess_table(guess, plan: _Plan, names: Sequence[str]) -> np.ndarray:
 
 def _stacked(plan: _Plan, flights, n_stations: int, n_knots: int) -> FlightArrays:
     """Every flight stacked (NumPy), padded to `n_stations` and `n_knots`."""
-    return _pad_data(stack_flights(plan.model, flights, plan.interpolation), n_stations, n_knots)
+    return _pad_data(stack_flights(plan.model, flights, plan.interpolation, plan.integrator), n_stations, n_knots)
 
 
 def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts: np.ndarray,
@@ -108,7 +108,7 @@ def _members(plan: _Plan, stacked: FlightArrays, candidates: np.ndarray, counts:
     `counts` are real."""
     data = FlightArrays(*(np.asarray(a)[rows][:, None] for a in (stacked.x, stacked.measured, stacked.mask,
                                                                  stacked.constants, stacked.knots, stacked.splines,
-                                                                 stacked.weight, stacked.breaks)))
+                                                                 stacked.weight, stacked.breaks, stacked.tolerance)))
     n = len(rows)
     slots = (np.asarray(plan.layout.coefficient_slots), np.asarray(plan.layout.initial_slots))
     return Member(np.asarray(candidates, dtype=float), np.asarray(counts), np.asarray(plan.fixed_values[rows]),
@@ -135,7 +135,8 @@ def _pad_data(data: FlightArrays, n_stations: int, n_knots: int) -> FlightArrays
         end = np.zeros(splines.shape[:2] + (extra, 4))
         end[..., 0] = (a + h * (b + h * (c + h * d)))[..., None]  # constant continuation, as `padded_spline`
         splines = np.concatenate([splines, end], axis=2)
-    return FlightArrays(x, measured, mask, np.asarray(data.constants), knots, splines, weight, np.asarray(data.breaks))
+    return FlightArrays(x, measured, mask, np.asarray(data.constants), knots, splines, weight, np.asarray(data.breaks),
+                        np.asarray(data.tolerance))
 
 
 def _check_flights(plan: _Plan, flights):
