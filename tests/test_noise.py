@@ -220,3 +220,24 @@ def test_a_held_input_is_integrated_exactly_across_its_steps():
     out = ff.simulate(model, {"k": 1.0, "y0": 0.0}, x, profiles={"u": (knots, u)}, interpolation={"u": "previous"})
     exact = np.array([np.sum(np.diff(np.minimum(knots, s)) * u[:-1]) for s in x])
     np.testing.assert_allclose(out["y"], exact, atol=1e-9)
+
+
+def test_the_integration_is_tightened_to_the_noise_or_a_loose_one_is_warned_about(clean):
+    """Noise of 1e-5 deg is below what rtol = atol = 1e-6 resolves: the default fit
+    refits at tighter tolerances (said in its notes) until the integration moves the
+    fitted channel by at most 1% of the noise; a user's integrator is kept and warned
+    about. At 0.3 deg noise nothing changes."""
+    rng = np.random.default_rng(8)
+    quiet = ff.Flight("f", STATIONS, {"alpha": clean + rng.normal(0, 1e-5, len(STATIONS))})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        tightened = ff.fit("pitch-cubic", quiet)
+        with pytest.warns(ff.FreeflightWarning, match="tighten the integrator"):
+            kept = ff.fit("pitch-cubic", quiet, integrator=ff.Integrator())
+    assert tightened.converged and tightened.problem.integrator.rtol < 1e-6
+    assert any("refitted at rtol" in note for note in tightened.notes)
+    assert kept.problem.integrator.rtol == 1e-6
+    assert tightened.parameters["C3"].value == pytest.approx(TRUE["C3"], rel=1e-4)
+    noisy = ff.Flight("f", STATIONS, {"alpha": clean + rng.normal(0, SIGMA, len(STATIONS))})
+    plain = ff.fit("pitch-cubic", noisy)
+    assert plain.problem.integrator.rtol == 1e-6 and not plain.notes
