@@ -43,6 +43,8 @@ DEFAULT_CHUNK_ACCELERATOR = 8192
 #: one device: windows of 16 members cost 12% more than windows of 1,024; 64 (one
 #: per slot) reports progress every 64 flights at a cost within the noise.
 WINDOW = 1.0
+#: Converged flights whose integration `_check_integration` refits first.
+CHECK_SAMPLE = 16
 #: Flights sharing their stations with fewer others than this are fitted with their
 #: own step sequences.
 SHARED_AT_LEAST = 8
@@ -81,6 +83,7 @@ def fit_batch(
     rescue: bool = True,
     noise=None,
     interpolation: Mapping[str, str] | None = None,
+    check_integration: bool = True,
 ) -> BatchResult:
     """Fit `model` to every flight of `flights` independently, in compiled batches.
 
@@ -119,6 +122,10 @@ def fit_batch(
     - `noise`, `interpolation`: as in `fit`, for every flight; with
       ``"per-channel"`` each flight's own sigmas are estimated (its relaxation refits
       queued through the same program).
+    - `check_integration`: `fit`'s check that the integration is fine enough for
+      the noise (`_check_integration`: the flights of least noise first, all if they
+      move), refitting finer the flights it moves by more than 1% of their noise
+      (``info["tightened"]`` counts them); False skips it.
 
     **Returns:** a `BatchResult`. Flights that do not converge have NaN `values`
     and their status says why; they never alter the other flights' results. A
@@ -167,13 +174,14 @@ def fit_batch(
     starts = _Starts(plan, flights, guess_table)
     outcomes: dict[int, object] = {i: _refused_outcome(i, stacked, len(plan.free_bases), int(max_iterations))
                                    for i in refused}
-    modes, calls = [], []
+    modes, calls, shared_of = [], [], {}
     progressed = [len(refused)]
     if progress is not None:
         progress(len(refused), n)
     for key in sorted(set(groups.values()), key=lambda k: (k == b"", k)):
         rows = [i for i in active if groups[i] == key]
         shared = key != b"" or (shared_steps is not False and len({stations[i] for i in rows}) == 1)
+        shared_of[key] = shared
         modes.append("shared-steps" if shared else "per-flight")
         slots = _slots(-(-len(rows) // len(devices)), chunk)
         window = max(1, int(WINDOW * slots))
@@ -210,53 +218,147 @@ def fit_batch(
                 break
             starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
         progressed[0] += len(rows)
+    queue = _Queue(model, plan, starts, groups, shared_of, devices, chunk, solver, int(max_iterations), calls)
     sigma = np.array([[noise.sigma.get(c, 1.0) for c in model.channel_names]] * n)
     if noise.relax:
-        stacked, sigma = _relax(model, plan, stacked, outcomes, starts, groups, stations, devices, chunk, solver,
-                                int(max_iterations), calls)
+        stacked, sigma = _relax(queue, stacked, outcomes)
+    tightened = 0
+    if check_integration:
+        levels = sigma if noise.kind != "common" else np.array([[_sd(stacked, outcomes[i], i, len(plan.free_bases))]
+                                                                   * len(model.channel_names) for i in range(n)])
+        stacked, tightened = _check_integration(queue, stacked, outcomes, levels)
+        if tightened:
+            warnings.warn(f"fit_batch: the integration at rtol {plan.integrator.rtol:g} moved the fitted channels of "
+                          f"{tightened} flight(s) by more than {policy.INTEGRATION_SHARE:g} of their noise; they were "
+                          "refitted at tighter tolerances (info['tightened'])", FreeflightWarning, stacklevel=3)
     return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
-                   solver, starts, len(calls), refused, noise, sigma)
+                   solver, starts, len(calls), refused, noise, sigma, tightened)
 
 
-def _relax(model, plan, stacked, outcomes, starts, groups, stations, devices, chunk, solver, max_iterations, calls):
+def _sd(stacked, outcome, i, p) -> float:
+    """Flight i's standard deviation of fit (weighted residuals; NaN if it did not converge)."""
+    if outcome.status != _corrections.CONVERGED:
+        return np.nan
+    n = int(np.sum(np.asarray(stacked.mask[i]) > 0))
+    return float(np.sqrt(np.sum(np.asarray(outcome.residuals) ** 2) / max(n - p, 1)))
+
+
+class _Queue:
+    """Refits of chosen flights of a batch from their solutions, through the queue
+    of the corrections (grouped as the first pass was: shared steps where stations
+    are shared), with the first solver of the batch's."""
+
+    def __init__(self, model, plan, starts, groups, shared, devices, chunk, solver, max_iterations, calls):
+        self.model, self.plan, self.starts, self.groups, self.shared = model, plan, starts, groups, shared
+        self.devices, self.chunk, self.solver, self.max_iterations, self.calls = (devices, chunk, solver,
+                                                                               max_iterations, calls)
+
+    def refit(self, rows, stacked, outcomes) -> dict:
+        """``{row: Outcome}`` of `rows` refitted on `stacked` from their outcomes' solutions."""
+        for i in rows:
+            self.starts._fixed_start[i] = np.asarray(outcomes[i].theta, dtype=float)
+        results = {}
+        for key in sorted({self.groups[i] for i in rows}, key=lambda k: (k == b"", k)):
+            group = [i for i in rows if self.groups[i] == key]
+            everyone = sum(1 for k in self.groups.values() if k == key)  # the first pass's program: no new compilation
+            shared = self.shared[key]
+            slots = _slots(-(-everyone // len(self.devices)), self.chunk)
+            corrections = _corrections.Corrections(
+                Evaluation(self.model, self.plan.integrator.program, shared_steps=shared),
+                policy.attempts(self.solver)[0], slots=slots, window=max(1, int(WINDOW * slots)),
+                max_steps=self.max_iterations)
+            results.update(_corrections.run(
+                corrections, group, lambda ids: _members(self.plan, stacked, *self.starts.of(ids)),
+                devices=self.devices if self.devices != tuple(jax.devices()[:1]) else None, calls=self.calls))
+        return results
+
+
+def _units(stacked, outcome, i) -> np.ndarray:
+    """Flight i's residuals ``(S, C)`` of `outcome` in the channels' units."""
+    weight = np.asarray(stacked.weight[i])
+    return np.asarray(outcome.residuals).reshape(weight.shape) / weight
+
+
+def _relax(queue: _Queue, stacked, outcomes):
     """The per-channel relaxation of `freeflight._noise` for every converged flight of
     a batch, each flight with its own sigmas: rounds of refits (from each flight's
     solution, through the same queue) until every flight's sigmas settle. Returns the
     re-weighted stack and the sigmas ``(N, C)``; a flight whose refit does not
     converge keeps that outcome (its status says so)."""
-    n = len(outcomes)
-    used = np.full((n, len(model.channel_names)), np.nan)
-    for i in range(n):
-        rows = np.asarray(stacked.weight[i])
-        used[i] = [1.0 / rows[0, c] for c in range(rows.shape[1])]
+    channels = queue.model.channel_names
+    used = np.array([1.0 / np.asarray(stacked.weight[i])[0] for i in range(len(outcomes))])
     for _ in range(policy.MAX_RELAXATIONS):
         todo, weight = [], np.array(stacked.weight)
         for i, outcome in outcomes.items():
             if outcome.status != _corrections.CONVERGED:
                 continue
-            units = np.asarray(outcome.residuals).reshape(weight.shape[1:]) / weight[i]
-            new = _noise.estimate(units[None], np.asarray(stacked.mask[i])[None], np.asarray(stacked.measured[i])[None],
-                                  model.channel_names)
-            old = dict(zip(model.channel_names, used[i]))
-            if not _noise.settled(old, new):
+            new = _noise.estimate(_units(stacked, outcome, i)[None], np.asarray(stacked.mask[i])[None],
+                                  np.asarray(stacked.measured[i])[None], channels)
+            if not _noise.settled(dict(zip(channels, used[i])), new):
                 todo.append(i)
-                used[i] = [new[c] for c in model.channel_names]
+                used[i] = [new[c] for c in channels]
                 weight[i] = np.where(np.asarray(stacked.mask[i]) > 0, 1.0 / used[i], 1.0)
-                starts._fixed_start[i] = np.asarray(outcome.theta, dtype=float)
         if not todo:
             break
         stacked = dataclasses.replace(stacked, weight=weight)
-        for key in sorted({groups[i] for i in todo}, key=lambda k: (k == b"", k)):
-            rows = [i for i in todo if groups[i] == key]
-            shared = key != b"" or len({stations[i] for i in rows}) == 1
-            slots = _slots(-(-len(rows) // len(devices)), chunk)
-            corrections = _corrections.Corrections(Evaluation(model, plan.integrator.program, shared_steps=shared),
-                                                   policy.attempts(solver)[0], slots=slots,
-                                                   window=max(1, int(WINDOW * slots)), max_steps=max_iterations)
-            results = _corrections.run(corrections, rows, lambda ids: _members(plan, stacked, *starts.of(ids)),
-                                       devices=devices if devices != tuple(jax.devices()[:1]) else None, calls=calls)
-            outcomes.update(results)
+        outcomes.update(queue.refit(todo, stacked, outcomes))
     return stacked, used
+
+
+def _check_integration(queue: _Queue, stacked, outcomes, sigma):
+    """`fit`'s integration check for a batch (`freeflight._fit.check_integration`):
+    the `CHECK_SAMPLE` converged flights of least noise are refitted at tolerances
+    `policy.TIGHTER` times smaller; if the fitted channels of any move by more than
+    `policy.INTEGRATION_SHARE` of their sigmas (``sigma (N, C)``), every converged
+    flight is checked, and each that moves keeps its finer fit (at most
+    `policy.TIGHTENINGS` times). Flights of one batch share an integration error of
+    similar size, so the flights of least noise are the first to show it. Returns
+    the stack (with each flight's tolerances) and how many flights were refitted
+    finer."""
+    tightened = set()
+    rows = sorted((i for i, o in outcomes.items() if o.status == _corrections.CONVERGED),
+                  key=lambda i: float(np.nanmin(sigma[i])))
+    candidates = rows[:CHECK_SAMPLE]
+    for round_index in range(policy.TIGHTENINGS):
+        tolerance = np.array(stacked.tolerance)
+        candidates = [i for i in candidates if np.min(tolerance[i]) > policy.FINEST_TOLERANCE]
+        if not candidates:
+            break
+        finer = tolerance.copy()
+        finer[candidates] = np.maximum(tolerance[candidates] / policy.TIGHTER, policy.FINEST_TOLERANCE)
+        trial = dataclasses.replace(stacked, tolerance=finer)
+        refits = queue.refit(candidates, trial, outcomes)
+        moved = []
+        for i in candidates:
+            refit = refits.get(i)
+            if refit is None or refit.status != _corrections.CONVERGED:
+                continue
+            change = np.abs(_units(trial, refit, i) - _units(stacked, outcomes[i], i)) * (np.asarray(stacked.mask[i]) > 0)
+            if np.max(change / sigma[i]) > policy.INTEGRATION_SHARE:
+                moved.append(i)
+        if not moved:
+            break
+        if round_index == 0 and len(candidates) < len(rows) and set(candidates) == set(rows[:CHECK_SAMPLE]):
+            extra = [i for i in rows if i not in candidates]  # the sample moved: check every flight
+            refits.update(queue.refit(extra, trial := dataclasses.replace(
+                trial, tolerance=np.where(np.isin(np.arange(len(finer)), extra)[:, None],
+                                          np.maximum(tolerance / policy.TIGHTER, policy.FINEST_TOLERANCE), finer)),
+                outcomes))
+            for i in extra:
+                refit = refits.get(i)
+                if refit is not None and refit.status == _corrections.CONVERGED:
+                    change = np.abs(_units(trial, refit, i) - _units(stacked, outcomes[i], i)) * (
+                        np.asarray(stacked.mask[i]) > 0)
+                    if np.max(change / sigma[i]) > policy.INTEGRATION_SHARE:
+                        moved.append(i)
+        kept = np.array(stacked.tolerance)
+        for i in moved:
+            outcomes[i] = refits[i]
+            kept[i] = np.asarray(trial.tolerance)[i]
+            tightened.add(i)
+        stacked = dataclasses.replace(stacked, tolerance=kept)
+        candidates = moved
+    return stacked, len(tightened)
 
 
 def _rescue_is_better(rescue, first, stacked, flight: int) -> bool:
@@ -363,7 +465,7 @@ class _Starts:
 
 
 def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chunk, solver, starts,
-            calls, refused: dict | None = None, noise=None, sigma=None) -> BatchResult:
+            calls, refused: dict | None = None, noise=None, sigma=None, tightened: int = 0) -> BatchResult:
     """The `BatchResult` of every flight's final `Outcome` (statistics by
     `freeflight._statistics`, as a single fit's)."""
     n = len(names)
@@ -416,6 +518,6 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
             "seconds": seconds, "fits_per_second": n / seconds if seconds > 0 else float("nan"),
             "chunks": calls, "chunk_size": chunk, "devices": len(devices), "modes": tuple(modes),
             "solver": solver, "rescued": len(starts.rescued), "vectorised_start": int(starts.vectorised.sum()),
-            "refused": tuple(refused.values()),
+            "refused": tuple(refused.values()), "tightened": tightened,
         }),
     )
