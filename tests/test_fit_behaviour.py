@@ -152,7 +152,7 @@ def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integrati
     from freeflight import _evaluate
 
     flights = gemini_flights(seed=2)
-    unique = ff.Integrator(rtol=1.2345e-6, atol=1.2345e-6)  # nothing traced with it yet
+    unique = ff.Integrator(max_steps=4097)  # nothing traced with it yet (tolerances are data: they would not do)
     problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights, integrator=unique)
     candidates = problem.start_candidates()
     assert len(candidates) >= 2

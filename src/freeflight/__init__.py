@@ -43,6 +43,7 @@ from ._result import FitResult as FitResult, IterationRecord as IterationRecord,
 from ._sensitivity import jacobian as jacobian  # noqa: E402
 from ._coefficients import CoefficientTable as CoefficientTable, Reference as Reference, coefficients as coefficients  # noqa: E402,E501
 from ._curves import Curve as Curve, moment_curves as moment_curves  # noqa: E402
+from ._profile import Profile as Profile, profiles as profiles  # noqa: E402
 from ._synthesize import describe_models as describe_models, synthesize as synthesize  # noqa: E402
 from ._simulate import Integrator as Integrator, simulate as simulate  # noqa: E402
 from ._tsit5 import UnrolledTsit5 as UnrolledTsit5  # noqa: E402

@@ -169,7 +169,7 @@ def relax(result: FitResult, options: dict) -> FitResult:
             break
         noise = dataclasses.replace(noise, sigma=sigma)
         refit, caught = _quiet(result.problem.with_noise(noise), result.free_values, options)
-        result = _continued(result, refit, relaxations=count)
+        result = _continued(result, refit, "noise", relaxations=count)
         if not result.converged:
             note = f"the per-channel noise relaxation stopped: refit {count} did not converge ({result.status})"
             break
@@ -211,7 +211,7 @@ def check_integration(result: FitResult, options: dict, *, adjust: bool) -> FitR
             result = _noted(result, f"{where}: tighten the integrator (e.g. Integrator(rtol={finer.rtol:g}, "
                                     f"atol={finer.atol:g}))")
             break
-        result, kept = _continued(result, refit), caught
+        result, kept = _continued(result, refit, "integration"), caught
         result = _noted(result, f"{where}; refitted at rtol {finer.rtol:g}, atol {finer.atol:g}")
     _replay(kept)
     return result
@@ -246,7 +246,7 @@ def _largest_move(a: FitResult, b: FitResult) -> tuple[float, str]:
     return worst, channel
 
 
-def _continued(first: FitResult, refit: FitResult, **fields) -> FitResult:
+def _continued(first: FitResult, refit: FitResult, why: str, **fields) -> FitResult:
     """`refit` (a fit from `first`'s solution) carrying `first`'s start, log and
     counts on: the log and sd history run through both (the refit's start is
     `first`'s end)."""
@@ -255,7 +255,8 @@ def _continued(first: FitResult, refit: FitResult, **fields) -> FitResult:
     return dataclasses.replace(refit, start=first.start, start_values=first.start_values, log=tuple(log),
                                sd_history=tuple(r.sd for r in log), iterations=len(log) - 1,
                                steps=first.steps + refit.steps, warnings=(*first.notes, *refit.warnings),
-                               notes=first.notes, **fields)
+                               notes=first.notes, refits=(*first.refits, (len(first.log), why)) if len(refit.log) > 1
+                               else first.refits, **fields)
 
 
 def _noted(result: FitResult, note: str) -> FitResult:

@@ -120,8 +120,9 @@ def figure_flight(result, flight: str, *, length_unit: str = "ft"):
     sd = result.sd_per_flight.get(flight, float("nan"))
     units = {channel_unit(model, c) for c in channels}
     unit = f" {units.pop()}".rstrip() if len(units) == 1 else ""
-    figure.suptitle(f"{flight}: measured and fitted motion ({model.name}, rms residual {sd:.3g}{unit})",
-                    fontsize=11)
+    what = "rms residual" if result.noise_model == "common" else "rms residual / sigma"
+    figure.suptitle(f"{flight}: measured and fitted motion ({model.name}, {what} "
+                    f"{sd:.3g}{unit if result.noise_model == 'common' else ''})", fontsize=11)
     return figure
 
 
@@ -205,8 +206,14 @@ def figure_convergence(result, unit: str = "deg"):
     for i, sd in enumerate(history):
         if i in (0, history.size - 1):
             ax.annotate(f"{sd:.4g}", (i, sd), textcoords="offset points", xytext=(7, -3), fontsize=8)
+    for begin, why in result.refits:  # a refit from the solution: new weights or tolerances
+        ax.axvline(begin - 0.5, color="0.5", lw=0.8, ls="--")
+        ax.annotate("sigmas\nre-estimated" if why == "noise" else "integration\ntightened", (begin - 0.5, 0.0),
+                    xycoords=("data", "axes fraction"), xytext=(3, 4), textcoords="offset points", fontsize=7,
+                    color="0.35", va="bottom")
     ax.set_xlabel("iteration")
-    ax.set_ylabel(_with_unit("standard deviation of the fit", unit))
+    ax.set_ylabel(_with_unit("standard deviation of the fit", unit) if result.noise_model == "common"
+                  else "standard deviation of residual / sigma")
     ax.xaxis.get_major_locator().set_params(integer=True)
     ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
     ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
@@ -332,7 +339,7 @@ def _source_of(fit):
 
 
 def write_report(subject, directory, *, force: bool = False, source=None, length_unit: str = "ft",
-                 command: str | None = None, coefficients=None) -> pathlib.Path:
+                 command: str | None = None, coefficients=None, intervals=None) -> pathlib.Path:
     """Write ``report.md`` and its PNG figures for a fit or a diagnosis.
 
     **Arguments:**
@@ -346,6 +353,8 @@ def write_report(subject, directory, *, force: bool = False, source=None, length
     - `length_unit`: the unit of the stations x, for axis labels (default ``"ft"``).
     - `command`: the command line that produced the report, quoted in it.
     - `coefficients`: a `CoefficientTable` of the (final) fit to add (``--reference``).
+    - `intervals`: profile `Intervals` of the (final) fit to add, with their figure
+      ``profiles.png`` (``--intervals profile``).
 
     **Returns:** the (absolute) path of ``report.md``.
     """
@@ -359,10 +368,16 @@ def write_report(subject, directory, *, force: bool = False, source=None, length
         text = _compose(staging, fit, diagnosis, source=source, length_unit=length_unit, command=command)
         if coefficients is not None:
             text += "\n" + _demote(coefficients.summary()) + "\n"
+        if intervals is not None:
+            _save(intervals.figure(), staging / "profiles.png")
+            text += ("\n" + _demote(intervals.summary()) + "\n\n![Likelihood profiles: profile t of each coefficient, "
+                     "the linear approximation dashed](profiles.png)\n")
         write_text(staging / "report.md", text, label="report")
         payload = subject.to_dict()
         if coefficients is not None:
             payload["coefficients"] = coefficients.to_dict()
+        if intervals is not None:
+            payload["intervals"] = intervals.to_dict()
         write_text(staging / ("diagnosis.json" if diagnosis else "fit.json"), dumps(payload) + "\n", label="report")
         write_text(staging / MARKER, "written by freeflight; `--force` may replace this folder\n", label="report")
         _share(staging)

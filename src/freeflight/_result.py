@@ -35,7 +35,7 @@ import numpy as np
 
 from . import _statistics
 from ._corrections import STATUS
-from ._errors import IdentifiabilityWarning
+from ._errors import IdentifiabilityWarning, ParameterError
 from ._io import provenance
 from ._noise import channel_units
 from ._text import cell, in_length, number
@@ -135,6 +135,8 @@ class FitResult:
     residual_model: Mapping[str, tuple[int, float]] = dataclasses.field(default_factory=dict)
     relaxations: int = 0
     notes: tuple[str, ...] = ()  # what the fitting did and said (a start set aside, a tightened integration), among `warnings`
+    refits: tuple[tuple[int, str], ...] = ()  # (entry of `log`, why) where a refit from the solution began:
+    # "noise" (the per-channel sigmas re-estimated) or "integration" (tighter tolerances)
 
     # -- derived -----------------------------------------------------------------------
 
@@ -218,6 +220,36 @@ class FitResult:
             integrator=self.problem.integrator, interpolation=self.problem.interpolation,
         )
         return {"x": x, **out}
+
+    def profile(self, name: str, *, points: int = 21, span: float = 4.0):
+        """The likelihood profile of the free unknown `name` (`freeflight._profile`):
+        `name` held at `points` values over ``value +- span * stderr`` (extended
+        where needed), every other unknown refitted, all in one batched call."""
+        from ._profile import profile
+
+        return profile(self, name, points=points, span=span)
+
+    def intervals(self, names=None, *, level: float = 0.95, points: int = 21):
+        """Profile intervals of `names` (default: the shared free coefficients) as one
+        `freeflight._profile.Intervals` (a table, its JSON and a figure)."""
+        from ._profile import intervals
+
+        return intervals(self, names, level=level, points=points)
+
+    def interval(self, name: str, level: float = 0.95, *, method: str = "profile") -> tuple[float, float]:
+        """The `level` confidence interval of the free unknown `name`: ``"profile"``
+        (likelihood profile, Bates & Watts' profile t; an end the profile never
+        reaches is infinite) or ``"linear"`` (``value +- t stderr``, Student's t
+        with n - p degrees of freedom)."""
+        from ._profile import check_name, t_quantile, interval
+
+        if method == "profile":
+            return interval(self, name, level)
+        if method != "linear":
+            raise ParameterError(f"interval method {method!r}: use 'profile' or 'linear'")
+        name = check_name(self, name)
+        half = t_quantile(level, max(self.n_observations - self.n_free, 1)) * self.parameters[name].stderr
+        return self.parameters[name].value - half, self.parameters[name].value + half
 
     def coefficients(self, reference, **options):
         """The fitted constants as tabulated aerodynamic coefficients (Cm_alpha,

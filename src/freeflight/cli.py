@@ -173,12 +173,14 @@ def _check_output(path, option: str, args, inputs=()) -> pathlib.Path | None:
     return check_output(path, label=option, inputs=inputs, replace=args.force, how="--force")
 
 
-def _write_json(subject, args, table=None) -> None:
+def _write_json(subject, args, table=None, intervals=None) -> None:
     from ._io import dumps, write_text
 
     payload = {**subject.to_dict(), "length_unit": args.length_unit}  # what L stands for in the units
     if table is not None:
         payload["coefficients"] = table.to_dict()
+    if intervals is not None:
+        payload["intervals"] = intervals.to_dict()
     text = dumps(payload) + "\n"
     if args.json == "-":
         _print(text, end="")
@@ -376,18 +378,21 @@ def _coefficient_table(args, result):
         return None
 
 
-def _write_outputs(args, subject, summary: str, table=None) -> None:
+def _write_outputs(args, subject, summary: str, table=None, intervals=None) -> None:
     """The outputs, then the summary on stdout (unless the JSON goes there); `table`:
-    the coefficient table of ``--reference``, added to each."""
-    if table is not None:
-        summary = f"{summary}\n\n{table.summary()}"
+    the coefficient table of ``--reference``, `intervals` the profile intervals of
+    ``--intervals profile``, added to each."""
+    for extra in (table, intervals):
+        if extra is not None:
+            summary = f"{summary}\n\n{extra.summary()}"
     if args.json is not None:  # first: the cheapest and the one scripts wait for
-        _write_json(subject, args, table)
+        _write_json(subject, args, table, intervals)
     if args.report is not None:
         from ._report import write_report
 
         path = write_report(subject, args.report, force=args.force, source=args.data,
-                            length_unit=args.length_unit, command=args.command_line, coefficients=table)
+                            length_unit=args.length_unit, command=args.command_line, coefficients=table,
+                            intervals=intervals)
         _announce(args, f"report: {path}")
     if args.json != "-":
         _print(summary)
@@ -429,7 +434,12 @@ def command_fit(args) -> int:
     log = None if args.quiet else IterationLog(sys.stderr, _channel_unit(model))
     result = fit(model, flights, **options, solver=args.solver, max_iterations=args.max_iterations,
                  on_iteration=log)
-    _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result))
+    intervals = None
+    if args.intervals == "profile" and result.converged:
+        _announce(args, "profiles of the shared coefficients")
+        intervals = result.intervals()
+    _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result),
+                   intervals)
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
@@ -620,6 +630,10 @@ def _add_fit_arguments(parser) -> None:
                         help="unit of the stations x, for report labels (default ft)")
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead of the summary")
     parser.add_argument("--report", metavar="DIR", help="write report.md with PNG figures to DIR")
+    parser.add_argument("--intervals", choices=("linear", "profile"), default="linear",
+                        help="confidence intervals of the shared coefficients: linear (value +- t stderr, in the "
+                        "table; default) or profile (likelihood profiles: a table, JSON 'intervals', and their "
+                        "figure in the report)")
     _add_common(parser)
 
 

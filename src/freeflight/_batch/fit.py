@@ -279,6 +279,15 @@ def _units(stacked, outcome, i) -> np.ndarray:
     return np.asarray(outcome.residuals).reshape(weight.shape) / weight
 
 
+def _moved(fine, coarse, mask, sigma) -> bool:
+    """Whether the fitted channels ``(S, C)`` moved between two fits by more than
+    `policy.INTEGRATION_SHARE` of their sigmas ``(C,)`` (any move where a sigma is 0)."""
+    change = np.abs(np.asarray(fine) - np.asarray(coarse)) * (np.asarray(mask) > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(change > 0, change / np.asarray(sigma), 0.0)
+    return bool(np.nanmax(np.where(np.isnan(relative), np.inf, relative), initial=0.0) > policy.INTEGRATION_SHARE)
+
+
 def _relax(queue: _Queue, stacked, outcomes):
     """The per-channel relaxation of `freeflight._noise` for every converged flight of
     a batch, each flight with its own sigmas: rounds of refits (from each flight's
@@ -333,8 +342,7 @@ def _check_integration(queue: _Queue, stacked, outcomes, sigma):
             refit = refits.get(i)
             if refit is None or refit.status != _corrections.CONVERGED:
                 continue
-            change = np.abs(_units(trial, refit, i) - _units(stacked, outcomes[i], i)) * (np.asarray(stacked.mask[i]) > 0)
-            if np.max(change / sigma[i]) > policy.INTEGRATION_SHARE:
+            if _moved(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i]):
                 moved.append(i)
         if not moved:
             break
@@ -346,11 +354,9 @@ def _check_integration(queue: _Queue, stacked, outcomes, sigma):
                 outcomes))
             for i in extra:
                 refit = refits.get(i)
-                if refit is not None and refit.status == _corrections.CONVERGED:
-                    change = np.abs(_units(trial, refit, i) - _units(stacked, outcomes[i], i)) * (
-                        np.asarray(stacked.mask[i]) > 0)
-                    if np.max(change / sigma[i]) > policy.INTEGRATION_SHARE:
-                        moved.append(i)
+                if refit is not None and refit.status == _corrections.CONVERGED and _moved(
+                        _units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i]):
+                    moved.append(i)
         kept = np.array(stacked.tolerance)
         for i in moved:
             outcomes[i] = refits[i]
