@@ -254,3 +254,41 @@ def test_fit_batch_checks_its_integration_against_the_noise(clean):
         batch = ff.fit_batch("pitch-cubic", quiet)
     assert batch.info["tightened"] == 20 and batch.n_converged == 20
     np.testing.assert_allclose(batch.value("C3"), TRUE["C3"], rtol=1e-4)
+
+
+def test_fit_batch_and_diagnose_take_the_noise_models():
+    """Per-channel noise in `fit_batch` estimates every flight's own sigmas; known
+    sigmas give unscaled standard errors there too; `diagnose` weighs its refits by
+    its base fit's sigmas."""
+    sigmas = {"alpha": 0.05, "beta": 1.0}
+    flights = [tricyclic_flight(seed, sigmas).replace(name=f"s{seed}") for seed in range(4)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batch = ff.fit_batch("tricyclic", flights, noise="per-channel")
+        known = ff.fit_batch("tricyclic", flights, noise=sigmas)
+        diagnosis = ff.diagnose("tricyclic", flights[:2], noise="per-channel", extensions=["channel-bias"],
+                                max_rounds=1)
+    assert batch.noise_model == "per-channel" and batch.n_converged == 4
+    np.testing.assert_allclose(batch.noise, [[0.05, 1.0]] * 4, rtol=0.25)
+    single = ff.fit("tricyclic", flights[0], noise="per-channel")
+    np.testing.assert_allclose(batch.noise[0], [single.noise["alpha"], single.noise["beta"]], rtol=1e-3)
+    assert known.noise_model == "known"
+    np.testing.assert_allclose(known.noise, [[0.05, 1.0]] * 4)
+    assert diagnosis.base.noise_model == "per-channel"
+    refits = [f for round_ in diagnosis.candidates for f in round_]
+    assert refits and all(np.isfinite(f.sd_before) for f in refits)
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--noise", "common", "alpha=0.1"], "give one noise model"),
+    (["--noise", "alpha=zero"], "is not a number"),
+    (["--noise", "alpha=-1"], "must be positive"),
+    (["--interpolation", "density"], "expected PROFILE=KIND"),
+])
+def test_the_command_line_refuses_bad_noise_and_interpolation(tmp_path, capsys, arguments, message):
+    from freeflight import cli
+    from freeflight.data import bundled
+
+    status = cli.main(["fit", str(bundled("gemini.csv")), "--model", "pitch-cubic", "--quiet", *arguments])
+    err = capsys.readouterr().err
+    assert status == 2 and message in err and len(err.strip().splitlines()) == 1, err
