@@ -24,7 +24,7 @@ FIT_KEYS = {"model", "converged", "status", "message", "solver", "start", "itera
             "sd_per_channel", "history", "n_observations", "n_free", "ssr", "aic", "bic", "parameters",
             "start_values", "correlation", "warnings", "provenance", "non_finite", "length_unit", "noise_model",
             "noise", "relaxations", "residual_model", "chi_square", "reduced_chi_square"}
-PARAMETER_KEYS = {"value", "stderr", "stderr_white", "fixed", "determined", "unit"}
+PARAMETER_KEYS = {"value", "stderr", "stderr_white", "stderr_dof", "fixed", "determined", "unit"}
 
 
 @pytest.fixture

@@ -57,25 +57,40 @@ def batch_coverage(clean, rho, n=200, seed=11):
     return inside.mean(), white.mean(), batch
 
 
+def t_coverage(batch, truth):
+    """Coverage of ``value +- t_{stderr_dof} stderr`` (`FitResult.interval(...,
+    method="linear")`)."""
+    from scipy import stats
+
+    ok = batch.converged
+    half = stats.t.ppf(0.975, batch.stderr_dof[ok]) * batch.stderr[ok]
+    return np.mean(np.abs(batch.values[ok] - truth) < half)
+
+
 def test_white_noise_intervals_cover_and_are_the_white_ones(clean):
     """White noise: the residual model is white for nearly every flight, so stderr
     is the white-noise value, and the 95% intervals cover 93-97% (200 fits, 6
     unknowns each)."""
     covered, white, batch = batch_coverage(clean, 0.0)
     assert 0.93 <= covered <= 0.97, covered
+    assert 0.93 <= t_coverage(batch, np.array([TRUE[b] for b in batch.free])) <= 0.97
     same = np.isclose(batch.stderr, batch.stderr_white, rtol=1e-12) | np.isnan(batch.stderr)
     assert same.all(axis=1).mean() >= 0.85
 
 
 def test_colored_noise_intervals_are_widened_for_single_flights(clean):
     """AR(1) noise of lag-1 correlation 0.9, one flight of 120 stations per fit: the
-    white-noise intervals cover ~55%; the default stderr (an AR model of the
-    residuals by restricted maximum likelihood, sandwich covariance) covers >= 90%
-    (measured 91.5%; the initial condition alpha0 is the worst, 87%: one flight
-    holds few independent samples of so slow a noise)."""
+    white-noise intervals cover ~55%. The default stderr (an AR model of the
+    residuals by restricted maximum likelihood, sandwich covariance) with 1.96
+    covers 91.5% (alpha0 87%: one flight holds few independent samples of so slow
+    a noise, so its stderr is itself uncertain, ~30%); with Student's t on its
+    Satterthwaite degrees of freedom (`interval(method="linear")`; median 5 for
+    alpha0, ~30 for the coefficients) 93-97% (measured 94.3%)."""
     covered, white, batch = batch_coverage(clean, 0.9)
     assert white < 0.7, white
     assert covered >= 0.90, covered
+    truth = np.array([TRUE[b] for b in batch.free])
+    assert 0.93 <= t_coverage(batch, truth) <= 0.97
     assert np.nanmedian(batch.stderr / batch.stderr_white) > 1.5
 
 

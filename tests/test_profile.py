@@ -192,7 +192,8 @@ def test_unusable_levels_are_refused(gemini_profiles):
 def test_the_only_free_unknown_is_profiled_by_evaluation(only_c3):
     assert only_c3.free == ("C3",)
     profile = _profile.profile(only_c3, "C3")
-    assert profile.converged.all() and profile.trace.shape == (21, 1)
+    # 21 points, extended where the 99% level lies beyond them (few degrees of freedom: colored residuals)
+    assert profile.converged.all() and profile.trace.shape[1] == 1 and len(profile.values) >= 21
     p = only_c3.parameters["C3"]
     assert profile.scale == pytest.approx(p.stderr_white / p.stderr)
     low, high = profile.interval()

@@ -448,7 +448,7 @@ class _Plan:
         white = parameter.stderr_white
         self.scale = float(white / parameter.stderr) if white and parameter.stderr else 1.0
         self.s2 = float(result.sd) ** 2 if result.problem.noise.estimated else 1.0
-        self.dof = max(result.n_observations - result.n_free, 1)
+        self.dof = parameter.stderr_dof or max(result.n_observations - result.n_free, 1)
         self.direction = _direction(result, self.index)
         self.held = _held_problem(result.problem, name)
         self.values: list[float] = []

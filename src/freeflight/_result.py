@@ -62,7 +62,10 @@ class Parameter:
     ``stderr`` is None for a fixed parameter and for one the data cannot determine
     (``determined=False``); it allows for autocorrelated residuals where the fit
     found them (`freeflight._statistics`), and ``stderr_white`` is the value that
-    assumes independent residuals. ``unit`` is the model's unit of it
+    assumes independent residuals. ``stderr_dof``: the degrees of freedom of the
+    variance ``stderr^2`` (n - p for white residuals; Satterthwaite's for colored
+    ones, where the residual model is estimated from few effective samples), for
+    Student-t intervals (`FitResult.interval`). ``unit`` is the model's unit of it
     (``Model.units``, in the length unit L of the data), empty where the model gives
     none.
     """
@@ -76,6 +79,7 @@ class Parameter:
     determined: bool = True
     unit: str = ""
     stderr_white: float | None = None
+    stderr_dof: float | None = None
 
     @property
     def relative_error(self) -> float | None:
@@ -240,7 +244,8 @@ class FitResult:
         """The `level` confidence interval of the free unknown `name`: ``"profile"``
         (likelihood profile, Bates & Watts' profile t; an end the profile never
         reaches is infinite) or ``"linear"`` (``value +- t stderr``, Student's t
-        with n - p degrees of freedom)."""
+        with the parameter's `Parameter.stderr_dof` degrees of freedom: n - p for
+        white residuals, fewer where the residuals' correlation was estimated)."""
         from ._profile import check_name, t_quantile, interval
 
         if method == "profile":
@@ -248,8 +253,9 @@ class FitResult:
         if method != "linear":
             raise ParameterError(f"interval method {method!r}: use 'profile' or 'linear'")
         name = check_name(self, name)
-        half = t_quantile(level, max(self.n_observations - self.n_free, 1)) * self.parameters[name].stderr
-        return self.parameters[name].value - half, self.parameters[name].value + half
+        parameter = self.parameters[name]
+        half = t_quantile(level, parameter.stderr_dof or max(self.n_observations - self.n_free, 1)) * parameter.stderr
+        return parameter.value - half, parameter.value + half
 
     def coefficients(self, reference, **options):
         """The fitted constants as tabulated aerodynamic coefficients (Cm_alpha,
@@ -386,7 +392,8 @@ class FitResult:
             "aic": float(self.aic),
             "bic": float(self.bic),
             "parameters": {
-                n: {"value": p.value, "stderr": p.stderr, "stderr_white": p.stderr_white, "fixed": p.fixed,
+                n: {"value": p.value, "stderr": p.stderr, "stderr_white": p.stderr_white, "stderr_dof": p.stderr_dof,
+                    "fixed": p.fixed,
                     "determined": p.determined, "unit": p.unit}
                 for n, p in self.parameters.items()
             },
@@ -466,7 +473,8 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
             parameters[name] = Parameter(name, float(theta[i]), float(stats.stderr[i]) if determined else None,
                                          False, layout.base[name], layout.flight[name], determined,
                                          problem.model.units.get(layout.base[name], ""),
-                                         float(stats.stderr_white[i]) if determined else None)
+                                         float(stats.stderr_white[i]) if determined else None,
+                                         float(stats.stderr_dof[i]) if determined else None)
         else:
             parameters[name] = Parameter(name, layout.fixed[name], None, True, layout.base[name], layout.flight[name],
                                          unit=problem.model.units.get(layout.base[name], ""))

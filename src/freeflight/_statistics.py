@@ -78,6 +78,7 @@ class Statistics:
     stderr_white: np.ndarray | None = None  # (..., p) white-noise standard errors
     ar_order: np.ndarray | None = None  # (..., C) order of each channel's residual model
     lag1: np.ndarray | None = None  # (..., C) lag-1 autocorrelation of each channel's residuals
+    stderr_dof: np.ndarray | None = None  # (..., p) degrees of freedom of each variance (n - p for white residuals)
 
     @property
     def n_free(self) -> int:
@@ -145,6 +146,7 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
 
         white = errors(covariance)
         order = lag1 = None
+        stderr_dof = np.broadcast_to(dof[..., None], white.shape).astype(float)
         if layout is not None:
             shape = residuals.shape[:-1] + tuple(layout)
             r = residuals.reshape(shape)
@@ -152,16 +154,53 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
             basis = (u * keep[..., None, :]).reshape(shape + (u.shape[-1],))  # the columns' span, orthonormal
             order, lag1 = residual_orders(r, mask)
             if np.any(order > 0):
-                autocovariance = residual_autocovariance(r, mask, basis, order)
-                if not scaled:  # known sigmas: only the correlation is estimated
-                    autocovariance = autocovariance / np.maximum(autocovariance[..., :1, :], 1e-300)
-                middle = toeplitz_gram((jacobian / norms).reshape(shape + (p,)), autocovariance)
-                colored = np.einsum("...pq,...qr,...rs->...ps", inverse, middle, inverse)
-                colored = colored / (scale[..., :, None] * scale[..., None, :])
-                chosen = np.any(order > 0, axis=-1)[..., None, None]
-                covariance = np.where(chosen, colored, covariance)
+                jn = (jacobian / norms).reshape(shape + (p,))
+
+                autocovariance, fits = _residual_models(r, mask, basis, order)
+                grams = lag_grams(jn, min(2 * autocovariance.shape[-2] + 8, jn.shape[-3] - 1))
+
+                def sandwich(autocovariance, index=()):
+                    """The colored-residual covariance of the fits (of fit `index`)."""
+                    if not scaled:  # known sigmas: only the correlation is estimated
+                        autocovariance = autocovariance / np.maximum(autocovariance[..., :1, :], 1e-300)
+                    middle = _weighted_grams(grams[index], autocovariance)
+                    return np.einsum("...pq,...qr,...rs->...ps", inverse[index], middle, inverse[index]) / (
+                        scale[index][..., :, None] * scale[index][..., None, :])
+
+                chosen = np.any(order > 0, axis=-1)
+                covariance = np.where(chosen[..., None, None], sandwich(autocovariance), covariance)
+                stderr_dof = np.where(chosen[..., None], _satterthwaite(jn, fits, order, sandwich, covariance,
+                                                                        stderr_dof), stderr_dof)
         stderr = errors(covariance)
-    return Statistics(ssr, n_observations, dof, sd, covariance, stderr, ~undetermined, vt, ~keep, white, order, lag1)
+    return Statistics(ssr, n_observations, dof, sd, covariance, stderr, ~undetermined, vt, ~keep, white, order, lag1,
+                      stderr_dof)
+
+
+def _satterthwaite(jn, fits, order, sandwich, covariance, white_dof) -> np.ndarray:
+    """``(..., p)``: the degrees of freedom of each colored-residual variance
+    (Satterthwaite: ``2 v^2 / Var(v)``, ``Var(v) = g^T W g`` with g the gradient of
+    the sandwich's diagonal v in the REML estimates of the residual model and W
+    their covariance; central differences), at most the white-noise ``n - p``."""
+    batch = jn.shape[:-4]
+    out = np.array(np.broadcast_to(white_dof, batch + jn.shape[-1:]), dtype=float)
+    n_stations = jn.shape[-3]
+    for index, (eta, w) in zip(np.ndindex(*batch), fits):
+        if not np.any(order[index] > 0) or not np.any(w):
+            continue
+        step = 1e-4
+        gradient = []
+        for k in range(len(eta)):
+            shift = np.eye(len(eta))[k] * step
+            up, down = (np.diagonal(sandwich(_autocovariance_of(eta + sign * shift, order[index], n_stations), index))
+                        for sign in (1.0, -1.0))
+            gradient.append((up - down) / (2 * step))
+        gradient = np.array(gradient)  # (eta, p)
+        variance = np.diagonal(covariance[index])
+        spread = np.einsum("kp,kl,lp->p", gradient, w, gradient)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nu = np.where(spread > 0, 2 * variance**2 / spread, np.inf)
+        out[index] = np.clip(nu, 1.0, out[index])
+    return out
 
 
 
@@ -240,13 +279,17 @@ def residual_autocovariance(r, mask, basis, order):
     coefficients (stationary by construction) and Sigma^-1/2 the exact AR
     prediction-error filter along each flight's measured stations. One small
     optimisation per fit (scipy's L-BFGS-B, from Yule-Walker)."""
+    return _residual_models(r, mask, basis, order)[0]
+
+
+def _residual_models(r, mask, basis, order):
+    """`residual_autocovariance`, and per fit (flattened leading axes) the REML
+    estimates and their covariance ``(eta, W)``."""
     batch = r.shape[:-3]
-    out = [None] * int(np.prod(batch, dtype=int))
-    for i, index in enumerate(np.ndindex(*batch)):
-        out[i] = _reml(r[index], mask[index], basis[index], order[index])
-    width = max(a.shape[0] for a in out)
-    padded = np.stack([np.concatenate([a, np.zeros((width - a.shape[0],) + a.shape[1:])]) for a in out])
-    return padded.reshape(batch + padded.shape[1:])
+    out = [_reml(r[index], mask[index], basis[index], order[index]) for index in np.ndindex(*batch)]
+    width = max(a[0].shape[0] for a in out)
+    padded = np.stack([np.concatenate([a[0], np.zeros((width - a[0].shape[0],) + a[0].shape[1:])]) for a in out])
+    return padded.reshape(batch + padded.shape[1:]), [(eta, w) for _, eta, w in out]
 
 
 def _reflected(kappa):
@@ -325,9 +368,37 @@ def _reml(r, mask, basis, order):
             solution = minimize(objective, start, method="L-BFGS-B").x
         except (ArithmeticError, ValueError, np.linalg.LinAlgError):
             solution = start
-    models = unpack(solution if np.all(np.isfinite(solution)) else start)
-    columns = []
-    for sigma, kappa in models:
+    eta = solution if np.all(np.isfinite(solution)) else start
+    return _autocovariance_of(eta, order, n_stations), eta, _estimate_covariance(objective, eta)
+
+
+def _estimate_covariance(objective, eta) -> np.ndarray:
+    """The covariance of REML estimates ``eta``: twice the inverse Hessian of
+    `objective` (-2 log restricted likelihood), by central differences (a
+    pseudo-inverse where it is singular; zeros where it cannot be formed)."""
+    k, step = len(eta), 1e-4
+    hessian = np.zeros((k, k))
+    with np.errstate(all="ignore"):
+        for i in range(k):
+            for j in range(i, k):
+                e_i, e_j = np.eye(k)[i] * step, np.eye(k)[j] * step
+                hessian[i, j] = hessian[j, i] = (objective(eta + e_i + e_j) - objective(eta + e_i - e_j)
+                                                 - objective(eta - e_i + e_j) + objective(eta - e_i - e_j)) / (4 * step**2)
+    if not np.all(np.isfinite(hessian)):
+        return np.zeros((k, k))
+    return 2 * np.linalg.pinv(hessian)
+
+
+def _autocovariance_of(eta, order, n_stations: int) -> np.ndarray:
+    """``(L + 1, C)``: each channel's autocovariance at lags 0..L of the AR models
+    ``eta`` (per channel: log standard deviation, then the order's reflection
+    coefficients as arctanh), until the correlation falls below
+    `NEGLIGIBLE_CORRELATION`."""
+    columns, i = [], 0
+    for c in range(len(order)):
+        sigma = float(np.exp(np.clip(eta[i], -700, 700)))
+        kappa = np.tanh(eta[i + 1: i + 1 + order[c]])
+        i += 1 + int(order[c])
         phi, innovation = _reflected(kappa)
         p, rho = len(kappa), [1.0]
         for k in range(1, n_stations):
@@ -340,6 +411,26 @@ def _reml(r, mask, basis, order):
         columns.append(np.array(rho) * sigma**2)
     width = max(len(col) for col in columns)
     return np.stack([np.concatenate([col, np.zeros(width - len(col))]) for col in columns], axis=-1)
+
+
+def lag_grams(jacobian, lags: int) -> np.ndarray:
+    """``(..., lags + 1, C, p, p)``: per channel, ``sum J_s J_s^T`` (lag 0) and ``sum
+    (J_s J_{s+k}^T + J_{s+k} J_s^T)`` over flights and stations s (lag k) of the
+    Jacobian ``(..., F, S, C, p)``: the sandwich's middle is their sum weighted by
+    the residual autocovariance (`_weighted_grams`)."""
+    n = jacobian.shape[-3]
+    grams = [np.einsum("...fscp,...fscq->...cpq", jacobian, jacobian)]
+    for k in range(1, lags + 1):
+        cross = np.einsum("...fscp,...fscq->...cpq", jacobian[..., : n - k, :, :], jacobian[..., k:, :, :])
+        grams.append(cross + np.swapaxes(cross, -1, -2))
+    return np.stack(grams, axis=-4)
+
+
+def _weighted_grams(grams, autocovariance) -> np.ndarray:
+    """``sum_k,c autocovariance[k, c] grams[k, c]`` ``(..., p, p)``, the lags beyond
+    either's length left out (`lag_grams` is made longer than the models need)."""
+    width = min(grams.shape[-4], autocovariance.shape[-2])
+    return np.einsum("...kc,...kcpq->...pq", autocovariance[..., :width, :], grams[..., :width, :, :, :])
 
 
 def toeplitz_gram(jacobian, autocovariance):

@@ -494,6 +494,7 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     values = np.where(converged[:, None], theta, np.nan)
     stderr = np.where(converged[:, None], stats.stderr, np.nan)
     stderr_white = np.where(converged[:, None], stats.stderr_white, np.nan)
+    stderr_dof = np.where(converged[:, None], stats.stderr_dof, np.nan)
     if noise is None or noise.kind == "common":
         sigma = np.repeat(sd[:, None], len(model.channel_names), axis=1)
     covariance = np.where(converged[:, None, None], stats.covariance, np.nan)
@@ -517,6 +518,7 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
         sd=_readonly(sd),
         n_observations=_readonly(n_obs, int),
         stderr_white=_readonly(stderr_white),
+        stderr_dof=_readonly(stderr_dof),
         noise=_readonly(sigma),
         noise_model="common" if noise is None else noise.kind,
         fixed=types.MappingProxyType({b: _readonly(plan.fixed_values[:, j]) for j, b in enumerate(plan.fixed_bases)}),

@@ -104,6 +104,7 @@ class BatchResult:
     info: Mapping[str, object]
     steps: np.ndarray | None = None
     stderr_white: np.ndarray | None = None
+    stderr_dof: np.ndarray | None = None  # (N, p) degrees of freedom of each stderr^2 (Parameter.stderr_dof)
     noise: np.ndarray | None = None
     noise_model: str = "common"
 
