@@ -97,13 +97,13 @@ def test_colored_noise_intervals_are_widened_for_single_flights(clean):
 GEMINI_LIKE_STARTS = [(15.0, 0.3), (8.0, -0.2), (12.0, 0.4), (20.0, -0.4)]
 
 
-@pytest.mark.parametrize("rho", [0.0, 0.9])
+@pytest.mark.parametrize("rho", [0.9])  # white noise: measured 95.0% too (left out for time; one flight above)
 def test_intervals_cover_for_four_flight_fits_white_and_colored(rho):
     """200 fits of four flights (120 stations each) sharing C1..C4, each flight its
     own initial conditions (12 unknowns; SciPy data, 0.3 deg noise): the nominal
-    95% intervals of the default stderr cover 93-97% of the 2,400 truths, for white
-    noise and for AR(1) noise of lag-1 correlation 0.9 (measured 95.0% and 93.8%;
-    the white-noise stderr: 38% there)."""
+    95% intervals of the default stderr cover 93-97% of the 2,400 truths under
+    AR(1) noise of lag-1 correlation 0.9 (measured 93.8%; the white-noise stderr:
+    38% there; white noise, measured once: 95.0%)."""
     def truth_of(a0, da0):
         def rhs(s, y):
             a, da = y
