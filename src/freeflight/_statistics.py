@@ -322,14 +322,15 @@ def _whitened(x, phi, innovation, sigma):
 
 def _reml(r, mask, basis, order):
     """`residual_autocovariance` of one fit: r, mask ``(F, S, C)``, basis ``(F, S, C,
-    k)``, order ``(C,)``; returns ``(L + 1, C)``."""
+    k)``, order ``(C,)``; returns the autocovariance ``(L + 1, C)``, the REML estimates
+    and their covariance."""
     from scipy.optimize import minimize
 
     n_flights, n_stations, n_channels = r.shape
     series = [(f, c, np.flatnonzero(mask[f, :, c])) for f in range(n_flights) for c in range(n_channels)]
     series = [(f, c, idx) for f, c, idx in series if idx.size]
-    if not series:
-        return np.zeros((1, n_channels))
+    if not series:  # nothing measured (a flight that was not fitted)
+        return np.zeros((1, n_channels)), np.zeros(0), np.zeros((0, 0))
     data = [np.concatenate([r[f, idx, c][:, None], basis[f, idx, c, :]], axis=1) for f, c, idx in series]
     start = []
     for c in range(n_channels):
