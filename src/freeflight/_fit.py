@@ -47,6 +47,7 @@ def fit(
     restart: bool = True,
     noise=None,
     interpolation: Mapping[str, str] | None = None,
+    check_integration: bool = True,
 ) -> FitResult:
     """Fit `model` to `flights` by differential corrections.
 
@@ -84,6 +85,10 @@ def fit(
       channel has one). ``result.noise`` gives the sigmas.
     - `interpolation`: ``{profile: "cubic" | "linear" | "previous"}`` for the known
       profiles (default cubic; linear or zero-order hold for step-like inputs).
+    - `check_integration`: check at the solution that the integration is fine
+      enough for the noise (`_check_integration`: one refit at 100x tighter
+      tolerances; with the default integrator, tightened and refitted where needed).
+      False skips it.
 
     **Returns:** a `FitResult`. A fit that does not converge returns its best iterate
     with ``converged=False`` and the reason in ``status``/``message``.
@@ -109,7 +114,8 @@ def fit(
         result = _better_start(problem, guessed, data, options)
     if problem.noise.relax:
         result = relax(result, options)
-    result = check_integration(result, options, adjust=integrator is None)
+    if check_integration:
+        result = _check_integration(result, options, adjust=integrator is None)
     if on_iteration is not None:
         for record in result.log:
             on_iteration(record)
@@ -180,7 +186,7 @@ def relax(result: FitResult, options: dict) -> FitResult:
     return _noted(result, note) if note else result
 
 
-def check_integration(result: FitResult, options: dict, *, adjust: bool) -> FitResult:
+def _check_integration(result: FitResult, options: dict, *, adjust: bool) -> FitResult:
     """`result`, its integration checked at the solution: refitted from it at
     tolerances `policy.TIGHTER` times smaller (the same compiled program: the
     tolerances are data), the fitted channels may move by at most
