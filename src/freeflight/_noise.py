@@ -123,8 +123,7 @@ def resolve(noise, model, flights, n_free: int) -> Noise:
     channels = model.channel_names
     columns = _sigma_columns(model, flights)
     if noise is None:
-        units = set(channel_units(model).values())
-        shared = len(channels) == 1 or (len(units) == 1 and "" not in units)
+        shared = len(channels) == 1 or _one_unit(model)
         noise = {} if columns and set(columns) == set(channels) else "common" if shared else "per-channel"
     if isinstance(noise, str):
         if noise not in KINDS:
@@ -135,7 +134,7 @@ def resolve(noise, model, flights, n_free: int) -> Noise:
                           f"{', '.join(SIGMA_PREFIX + c for c in columns)} are not used", FreeflightWarning,
                           stacklevel=4)
         if noise == "per-channel":
-            _check_per_channel(model, flights, n_free)
+            check_per_channel(model, flights, n_free)
             return Noise("per-channel", _first_sigmas(model, flights), relax=True)
         return Noise("common", dict.fromkeys(channels, 1.0))
     if not isinstance(noise, Mapping):
@@ -185,7 +184,16 @@ def _check_column(model, flights, channel: str, fallback: bool) -> None:
                             f"{column!r}: {value}; a sigma must be positive where {channel!r} is measured")
 
 
-def _check_per_channel(model, flights, n_free: int) -> None:
+def _one_unit(model) -> bool:
+    """Whether every channel of `model` has the same known unit."""
+    units = set(channel_units(model).values())
+    return len(units) == 1 and "" not in units
+
+
+def check_per_channel(model, flights, n_free: int) -> None:
+    """`DataError` unless every channel has more measured values over `flights` than
+    the `n_free` unknowns (``"per-channel"`` estimates its sigma from them; `fit_batch`
+    checks each flight)."""
     for channel in model.channel_names:
         count = sum(int(np.count_nonzero(np.isfinite(np.asarray(f.columns[channel], dtype=float))))
                     for f in flights if channel in f.columns)
@@ -199,8 +207,7 @@ def _first_sigmas(model, flights) -> dict[str, float]:
     channels share one known unit (the unweighted fit), else each channel's spread
     (standard deviation of its measured values over every flight; 1 where it has
     none)."""
-    units = set(channel_units(model).values())
-    if len(units) == 1 and "" not in units:
+    if _one_unit(model):
         return dict.fromkeys(model.channel_names, 1.0)
     sigma = {}
     for channel in model.channel_names:

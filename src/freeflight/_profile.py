@@ -396,11 +396,7 @@ def solve_all(jobs) -> list[Point]:
             if not pending:
                 break
             try:
-                members = {i: batch._padded_member(jobs[i].problem, jobs[i].start, jobs[i].width) for i in pending}
-                corrections = _corrections.Corrections(jobs[pending[0]].problem.evaluation, solver, slots=batch.SLOTS,
-                                                       window=batch.WINDOW, max_steps=policy.MAX_ITERATIONS)
-                outcomes = _corrections.run(corrections, pending,
-                                            lambda ids: _corrections.stack([members[i] for i in ids]))
+                outcomes = batch.solve_outcomes(jobs, pending, solver)
             except (FreeflightError, ArithmeticError, ValueError, RuntimeError) as error:
                 for i in pending:
                     points[i] = points[i] or Point(None, math.nan, "failed", f"solve failed: {error}", ran=False)

@@ -24,7 +24,7 @@ the uncertainty (AR(1) noise of lag-1 correlation 0.9 at 120 stations: 2.3x). Gi
 the residuals' layout (flights, stations, channels), each channel's residuals are
 described by an autoregressive model along the stations (lag = one station, pooled
 over the flights): its order 0..`MAX_AR_ORDER` chosen by BIC (Yule-Walker), its
-parameters by restricted maximum likelihood given the fit (`residual_autocovariance`:
+parameters by restricted maximum likelihood given the fit (`residual_models`:
 a fit absorbs part of the noise, which the residuals alone understate), and the
 covariance becomes the sandwich
 
@@ -156,7 +156,7 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
             if np.any(order > 0):
                 jn = (jacobian / norms).reshape(shape + (p,))
 
-                autocovariance, fits = _residual_models(r, mask, basis, order)
+                autocovariance, fits = residual_models(r, mask, basis, order)
                 grams = lag_grams(jn, min(2 * autocovariance.shape[-2] + 8, jn.shape[-3] - 1))
 
                 def sandwich(autocovariance, index=()):
@@ -203,19 +203,15 @@ def _satterthwaite(jn, fits, order, sandwich, covariance, white_dof) -> np.ndarr
     return out
 
 
-
-
 # -- colored residuals ----------------------------------------------------------------------
 # Arrays are laid out (..., F, S, C): flights, stations, channels; lags count stations.
 
 
-def _pair_sums(a, b, k, stations_axis):
-    """``sum over flights and stations s of a[s] * b[s + k]``: `stations_axis` is the
-    stations' (negative) axis, the flights' the one before it."""
-    n = a.shape[stations_axis]
-    head = np.take(a, np.arange(n - k), axis=stations_axis)
-    tail = np.take(b, np.arange(k, n), axis=stations_axis)
-    return np.sum(head * tail, axis=(stations_axis - 1, stations_axis))
+def _lagged_sum(a, k):
+    """``sum over flights and stations s of a[s] * a[s + k]`` of ``a`` ``(..., F, S,
+    C)``: ``(..., C)``."""
+    n = a.shape[-2]
+    return np.sum(a[..., : n - k, :] * a[..., k:, :], axis=(-3, -2))
 
 
 def residual_orders(r, mask):
@@ -224,7 +220,7 @@ def residual_orders(r, mask):
     flights) and its lag-1 sample autocorrelation."""
     top = int(min(MAX_AR_ORDER, max(r.shape[-2] - 2, 0)))
     count = np.maximum(np.sum(mask, axis=(-3, -2)), 1).astype(float)
-    gamma = np.stack([_pair_sums(r, r, k, -2) for k in range(top + 1)], axis=-2) / count[..., None, :]
+    gamma = np.stack([_lagged_sum(r, k) for k in range(top + 1)], axis=-2) / count[..., None, :]
     _, innovation = _levinson(gamma, top)
     bic = count[..., None, :] * np.log(np.maximum(innovation, 1e-300)) + np.arange(top + 1)[:, None] * np.log(count)[
         ..., None, :]
@@ -251,23 +247,11 @@ def _levinson(gamma, top):
     return phi, innovation
 
 
-def _toeplitz_apply(autocovariance, a, mask):
-    """``Sigma a`` for ``a`` ``(..., F, S, C, k)``, Sigma the block-Toeplitz residual
-    covariance of every flight and channel (`autocovariance` ``(..., L + 1, C)``),
-    between measured stations only."""
-    out = autocovariance[..., None, :1, :, None] * a
-    n = a.shape[-3]
-    for k in range(1, min(autocovariance.shape[-2], n)):
-        g = autocovariance[..., None, k: k + 1, :, None]
-        out[..., : n - k, :, :] += g * a[..., k:, :, :]
-        out[..., k:, :, :] += g * a[..., : n - k, :, :]
-    return out * mask[..., None]
-
-
-def residual_autocovariance(r, mask, basis, order):
+def residual_models(r, mask, basis, order):
     """Each channel's residual autocovariance at lags 0..L ``(..., L + 1, C)``: the
     AR model of `order` (``(..., C)``) of restricted maximum likelihood (REML) given
-    the fit.
+    the fit; and per fit (flattened leading axes) the REML estimates and their
+    covariance ``(eta, W)``.
 
     The residuals are ``M e``, ``M = I - Q Q^T`` (`basis` Q ``(..., F, S, C, k)``: the
     Jacobian's column span), so a fit absorbs part of the noise: at lag-1
@@ -279,12 +263,6 @@ def residual_autocovariance(r, mask, basis, order):
     coefficients (stationary by construction) and Sigma^-1/2 the exact AR
     prediction-error filter along each flight's measured stations. One small
     optimisation per fit (scipy's L-BFGS-B, from Yule-Walker)."""
-    return _residual_models(r, mask, basis, order)[0]
-
-
-def _residual_models(r, mask, basis, order):
-    """`residual_autocovariance`, and per fit (flattened leading axes) the REML
-    estimates and their covariance ``(eta, W)``."""
     batch = r.shape[:-3]
     out = [_reml(r[index], mask[index], basis[index], order[index]) for index in np.ndindex(*batch)]
     width = max(a[0].shape[0] for a in out)
@@ -321,7 +299,7 @@ def _whitened(x, phi, innovation, sigma):
 
 
 def _reml(r, mask, basis, order):
-    """`residual_autocovariance` of one fit: r, mask ``(F, S, C)``, basis ``(F, S, C,
+    """`residual_models` of one fit: r, mask ``(F, S, C)``, basis ``(F, S, C,
     k)``, order ``(C,)``; returns the autocovariance ``(L + 1, C)``, the REML estimates
     and their covariance."""
     from scipy.optimize import minimize
@@ -337,7 +315,7 @@ def _reml(r, mask, basis, order):
         values = r[..., c][mask[..., c]]
         start.append(np.log(max(float(np.sqrt(np.mean(values**2))) if values.size else 1.0, 1e-300)))
         if order[c]:
-            gamma = np.array([_pair_sums(r[..., c:c + 1], r[..., c:c + 1], k, -2)[0] for k in range(order[c] + 1)])
+            gamma = np.array([_lagged_sum(r[..., c:c + 1], k)[0] for k in range(order[c] + 1)])
             phi, _ = _levinson(gamma[:, None], int(order[c]))
             start += list(np.arctanh(np.clip([phi[k, k, 0] for k in range(1, order[c] + 1)], -0.99, 0.99)))
 
@@ -432,11 +410,3 @@ def _weighted_grams(grams, autocovariance) -> np.ndarray:
     either's length left out (`lag_grams` is made longer than the models need)."""
     width = min(grams.shape[-4], autocovariance.shape[-2])
     return np.einsum("...kc,...kcpq->...pq", autocovariance[..., :width, :], grams[..., :width, :, :, :])
-
-
-def toeplitz_gram(jacobian, autocovariance):
-    """``sum over flights and channels of J_fc^T Sigma_c J_fc`` ``(..., p, p)`` for the
-    Jacobian ``(..., F, S, C, p)`` (0 where not measured) and each channel's residual
-    autocovariance at lags 0..L ``(..., L + 1, C)``."""
-    everywhere = np.ones(jacobian.shape[:-1], bool)
-    return np.einsum("...fscp,...fscq->...pq", jacobian, _toeplitz_apply(autocovariance, jacobian, everywhere))

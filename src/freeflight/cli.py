@@ -610,7 +610,8 @@ def _add_inputs(parser) -> None:
     parser.add_argument("--noise", nargs="+", action="extend", metavar="MODEL|CHANNEL=SIGMA",
                         help="noise model: common (one sigma, estimated), per-channel (one per channel, maximum "
                         "likelihood), or known sigmas alpha=0.1 beta=0.2 (default: sigma_<channel> columns where "
-                        "every channel has one, else per-channel for several channels, common for one)")
+                        "every channel has one, else common when the channels share one unit, per-channel when "
+                        "their units differ; docs/noise.md)")
     parser.add_argument("--interpolation", nargs="+", action="extend", metavar="PROFILE=KIND",
                         help="interpolation of a known profile: cubic (default), linear or previous (held), "
                         "e.g. de=linear")

@@ -152,7 +152,7 @@ def fit_batch(
     noise = _noise.resolve(noise, model, flights, len(plan.free_bases))
     if noise.relax:
         for flight in flights:
-            _noise._check_per_channel(model, [flight], len(plan.free_bases))
+            _noise.check_per_channel(model, [flight], len(plan.free_bases))
     refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}
     if refused:
         shown = "; ".join(list(refused.values())[:3]) + (f"; ... ({len(refused)} in all)" if len(refused) > 3 else "")
@@ -279,6 +279,19 @@ def _units(stacked, outcome, i) -> np.ndarray:
     return np.asarray(outcome.residuals).reshape(weight.shape) / weight
 
 
+def _finer(queue: _Queue, stacked, outcomes, rows, sigma):
+    """``(stack at tolerances policy.TIGHTER times smaller, {row: finer outcome})``:
+    `rows` (those not yet at `policy.FINEST_TOLERANCE`) refitted finer from their
+    solutions, the outcomes kept where the fitted channels moved by more than
+    `policy.INTEGRATION_SHARE` of their sigmas (`_moved`)."""
+    tolerance = np.asarray(stacked.tolerance)
+    trial = dataclasses.replace(stacked, tolerance=np.maximum(tolerance / policy.TIGHTER, policy.FINEST_TOLERANCE))
+    rows = [i for i in rows if np.min(tolerance[i]) > policy.FINEST_TOLERANCE]
+    refits = queue.refit(rows, trial, outcomes) if rows else {}
+    return trial, {i: refit for i, refit in refits.items() if refit.status == _corrections.CONVERGED
+                   and _moved(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i])}
+
+
 def _moved(fine, coarse, mask, sigma) -> bool:
     """Whether the fitted channels ``(S, C)`` moved between two fits by more than
     `policy.INTEGRATION_SHARE` of their sigmas ``(C,)`` (any move where a sigma is 0)."""
@@ -315,7 +328,7 @@ def _relax(queue: _Queue, stacked, outcomes):
 
 
 def _check_integration(queue: _Queue, stacked, outcomes, sigma):
-    """`fit`'s integration check for a batch (`freeflight._fit.check_integration`):
+    """`fit`'s integration check for a batch (`freeflight._fit._check_integration`):
     the `CHECK_SAMPLE` converged flights of least noise are refitted at tolerances
     `policy.TIGHTER` times smaller; if the fitted channels of any move by more than
     `policy.INTEGRATION_SHARE` of their sigmas (``sigma (N, C)``), every converged
@@ -329,41 +342,17 @@ def _check_integration(queue: _Queue, stacked, outcomes, sigma):
                   key=lambda i: float(np.nanmin(sigma[i])))
     candidates = rows[:CHECK_SAMPLE]
     for round_index in range(policy.TIGHTENINGS):
-        tolerance = np.array(stacked.tolerance)
-        candidates = [i for i in candidates if np.min(tolerance[i]) > policy.FINEST_TOLERANCE]
-        if not candidates:
-            break
-        finer = tolerance.copy()
-        finer[candidates] = np.maximum(tolerance[candidates] / policy.TIGHTER, policy.FINEST_TOLERANCE)
-        trial = dataclasses.replace(stacked, tolerance=finer)
-        refits = queue.refit(candidates, trial, outcomes)
-        moved = []
-        for i in candidates:
-            refit = refits.get(i)
-            if refit is None or refit.status != _corrections.CONVERGED:
-                continue
-            if _moved(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i]):
-                moved.append(i)
+        trial, moved = _finer(queue, stacked, outcomes, candidates, sigma)
+        if moved and round_index == 0:  # the sample moved: check every other flight too
+            moved.update(_finer(queue, stacked, outcomes, rows[CHECK_SAMPLE:], sigma)[1])
         if not moved:
             break
-        if round_index == 0 and len(candidates) < len(rows) and set(candidates) == set(rows[:CHECK_SAMPLE]):
-            extra = [i for i in rows if i not in candidates]  # the sample moved: check every flight
-            refits.update(queue.refit(extra, trial := dataclasses.replace(
-                trial, tolerance=np.where(np.isin(np.arange(len(finer)), extra)[:, None],
-                                          np.maximum(tolerance / policy.TIGHTER, policy.FINEST_TOLERANCE), finer)),
-                outcomes))
-            for i in extra:
-                refit = refits.get(i)
-                if refit is not None and refit.status == _corrections.CONVERGED and _moved(
-                        _units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i]):
-                    moved.append(i)
-        kept = np.array(stacked.tolerance)
-        for i in moved:
-            outcomes[i] = refits[i]
-            kept[i] = np.asarray(trial.tolerance)[i]
+        tolerance = np.array(stacked.tolerance)
+        for i, refit in moved.items():
+            outcomes[i], tolerance[i] = refit, np.asarray(trial.tolerance)[i]
             tightened.add(i)
-        stacked = dataclasses.replace(stacked, tolerance=kept)
-        candidates = moved
+        stacked = dataclasses.replace(stacked, tolerance=tolerance)
+        candidates = list(moved)
     return stacked, len(tightened)
 
 

@@ -137,15 +137,21 @@ def _retry(refit: Refit) -> bool:
     return refit.result is not None and not refit.result.converged
 
 
+def solve_outcomes(jobs, indices, solver_name) -> dict:
+    """``{index: Outcome}`` of the jobs `indices` (one shape group: `_shape_key`)
+    solved with `solver_name` through one compiled program (padded alike); raises
+    what the solve raises."""
+    members = {i: _padded_member(jobs[i].problem, jobs[i].start, jobs[i].width) for i in indices}
+    corrections = _corrections.Corrections(jobs[indices[0]].problem.evaluation, solver_name, slots=SLOTS,
+                                           window=WINDOW, max_steps=policy.MAX_ITERATIONS)
+    return _corrections.run(corrections, indices, lambda ids: _corrections.stack([members[i] for i in ids]))
+
+
 def _solve_group(jobs, indices, refits, solver_name):
     if not indices:
         return
     try:
-        members = {i: _padded_member(jobs[i].problem, jobs[i].start, jobs[i].width) for i in indices}
-        first = jobs[indices[0]].problem
-        corrections = _corrections.Corrections(first.evaluation, solver_name, slots=SLOTS, window=WINDOW,
-                                               max_steps=policy.MAX_ITERATIONS)
-        outcomes = _corrections.run(corrections, indices, lambda ids: _corrections.stack([members[i] for i in ids]))
+        outcomes = solve_outcomes(jobs, indices, solver_name)
     except (FreeflightError, ArithmeticError, ValueError, RuntimeError) as error:
         for i in indices:
             refits[i] = Refit(None, error=f"solve failed: {error}")
