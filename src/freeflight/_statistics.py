@@ -159,28 +159,43 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
                 autocovariance, fits = residual_models(r, mask, basis, order)
                 grams = lag_grams(jn, min(2 * autocovariance.shape[-2] + 8, jn.shape[-3] - 1))
 
+                # The sandwich's diagonal is linear in the autocovariance: per lag and
+                # channel, diag(A G_kc A) / scale^2 (A the normalised inverse).
+                spread = inverse[..., None, None, :, :]
+                diagonals = np.sum((spread @ grams) * spread, axis=-1) / (scale**2)[..., None, None, :]
+
                 def sandwich(autocovariance, index=()):
                     """The colored-residual covariance of the fits (of fit `index`)."""
-                    if not scaled:  # known sigmas: only the correlation is estimated
-                        autocovariance = autocovariance / np.maximum(autocovariance[..., :1, :], 1e-300)
-                    middle = _weighted_grams(grams[index], autocovariance)
-                    return np.einsum("...pq,...qr,...rs->...ps", inverse[index], middle, inverse[index]) / (
-                        scale[index][..., :, None] * scale[index][..., None, :])
+                    middle = _weighted_grams(grams[index], _relative(autocovariance, scaled))
+                    return inverse[index] @ middle @ inverse[index] / (scale[index][..., :, None] * scale[index][..., None, :])
+
+                def variances(autocovariance, index):
+                    """The sandwich's diagonal (of fit `index`) alone."""
+                    return _weighted_grams(diagonals[index][..., None], _relative(autocovariance, scaled))[..., 0]
 
                 chosen = np.any(order > 0, axis=-1)
                 covariance = np.where(chosen[..., None, None], sandwich(autocovariance), covariance)
-                stderr_dof = np.where(chosen[..., None], _satterthwaite(jn, fits, order, sandwich, covariance,
+                stderr_dof = np.where(chosen[..., None], _satterthwaite(jn, fits, order, variances, covariance,
                                                                         stderr_dof), stderr_dof)
         stderr = errors(covariance)
     return Statistics(ssr, n_observations, dof, sd, covariance, stderr, ~undetermined, vt, ~keep, white, order, lag1,
                       stderr_dof)
 
 
-def _satterthwaite(jn, fits, order, sandwich, covariance, white_dof) -> np.ndarray:
+def _relative(autocovariance, scaled: bool):
+    """The autocovariance the sandwich weighs by: as estimated, or (known sigmas,
+    ``scaled`` False) its correlation only."""
+    if scaled:
+        return autocovariance
+    return autocovariance / np.maximum(autocovariance[..., :1, :], 1e-300)
+
+
+def _satterthwaite(jn, fits, order, variances, covariance, white_dof) -> np.ndarray:
     """``(..., p)``: the degrees of freedom of each colored-residual variance
     (Satterthwaite: ``2 v^2 / Var(v)``, ``Var(v) = g^T W g`` with g the gradient of
-    the sandwich's diagonal v in the REML estimates of the residual model and W
-    their covariance; central differences), at most the white-noise ``n - p``."""
+    the sandwich's diagonal v (`variances(autocovariance, index)`) in the REML
+    estimates of the residual model and W their covariance; central differences),
+    at most the white-noise ``n - p``."""
     batch = jn.shape[:-4]
     out = np.array(np.broadcast_to(white_dof, batch + jn.shape[-1:]), dtype=float)
     n_stations = jn.shape[-3]
@@ -191,7 +206,7 @@ def _satterthwaite(jn, fits, order, sandwich, covariance, white_dof) -> np.ndarr
         gradient = []
         for k in range(len(eta)):
             shift = np.eye(len(eta))[k] * step
-            up, down = (np.diagonal(sandwich(_autocovariance_of(eta + sign * shift, order[index], n_stations), index))
+            up, down = (variances(_autocovariance_of(eta + sign * shift, order[index], n_stations), index)
                         for sign in (1.0, -1.0))
             gradient.append((up - down) / (2 * step))
         gradient = np.array(gradient)  # (eta, p)
@@ -335,11 +350,16 @@ def _reml(r, mask, basis, order):
             parts.append(w)
             logdet += contribution
         w = np.concatenate(parts)
-        q, triangle = np.linalg.qr(w[:, 1:])
-        projected = q.T @ w[:, 0]
-        kept = np.abs(np.diagonal(triangle)) > 1e-300
-        return (logdet + 2 * np.sum(np.log(np.abs(np.diagonal(triangle))[kept]))
-                + w[:, 0] @ w[:, 0] - projected @ projected)
+        w = np.concatenate([w[:, 1:], w[:, :1]], axis=1)  # the columns' span, then the residuals
+        gram = w.T @ w  # one Cholesky of the Gram: twice as fast as a QR of w here
+        diagonal = np.diagonal(gram)
+        ridge = np.where(diagonal > 0, 1e-13 * diagonal, 1.0)  # inert (zero) columns
+        ridge[-1] = 1e-13 * diagonal[-1] + 1e-300
+        gram = gram + np.diag(ridge)
+        triangle = np.diagonal(np.linalg.cholesky(gram))
+        kept = diagonal[:-1] > 0
+        # log|Q^T Sigma^-1 Q| and r^T P r (the residuals' part the columns leave: the last pivot)
+        return logdet + 2 * np.sum(np.log(triangle[:-1][kept])) + triangle[-1] ** 2
 
     start = np.clip(np.nan_to_num(np.array(start)), -700, 700)
     with np.errstate(all="ignore"):
@@ -398,9 +418,15 @@ def lag_grams(jacobian, lags: int) -> np.ndarray:
     Jacobian ``(..., F, S, C, p)``: the sandwich's middle is their sum weighted by
     the residual autocovariance (`_weighted_grams`)."""
     n = jacobian.shape[-3]
-    grams = [np.einsum("...fscp,...fscq->...cpq", jacobian, jacobian)]
+    by_channel = np.moveaxis(jacobian, -2, -4)  # (..., C, F, S, p)
+
+    def products(a, b):  # sum over flights and stations of a^T b, per channel: (..., C, p, p)
+        flat = a.shape[:-3] + (-1, a.shape[-1])
+        return np.swapaxes(a.reshape(flat), -1, -2) @ b.reshape(flat)
+
+    grams = [products(by_channel, by_channel)]
     for k in range(1, lags + 1):
-        cross = np.einsum("...fscp,...fscq->...cpq", jacobian[..., : n - k, :, :], jacobian[..., k:, :, :])
+        cross = products(by_channel[..., : n - k, :], by_channel[..., k:, :])
         grams.append(cross + np.swapaxes(cross, -1, -2))
     return np.stack(grams, axis=-4)
 
@@ -409,4 +435,4 @@ def _weighted_grams(grams, autocovariance) -> np.ndarray:
     """``sum_k,c autocovariance[k, c] grams[k, c]`` ``(..., p, p)``, the lags beyond
     either's length left out (`lag_grams` is made longer than the models need)."""
     width = min(grams.shape[-4], autocovariance.shape[-2])
-    return np.einsum("...kc,...kcpq->...pq", autocovariance[..., :width, :], grams[..., :width, :, :, :])
+    return np.einsum("...kc,...kcpq->...pq", autocovariance[..., :width, :], grams[..., :width, :, :, :], optimize=True)
