@@ -235,9 +235,10 @@ def test_report_and_json_carry_the_findings(tmp_path):
 
 
 def test_linearized_holdout_matches_refitting_every_fold():
-    """Held-out validation refits each training fold by one Gauss-Newton correction
-    from the full-data solution. Refitting every fold to convergence (the same batched
-    solve, the held-out stations removed) gives nearly the same gain."""
+    """Held-out validation refits each training fold (contiguous blocks of stations)
+    by one Gauss-Newton correction from the full-data solution. Refitting every fold
+    to convergence (the same batched solve, the held-out stations removed) gives
+    nearly the same gain."""
     from freeflight._diagnose import batch, search
 
     diagnosis, _ = diagnosed(CASES[1])
@@ -251,17 +252,22 @@ def test_linearized_holdout_matches_refitting_every_fold():
         assert full.free == fitted.free
         jobs = []
         for j in range(folds):
-            training = ff.Flights([f.with_columns(alpha=np.where(np.arange(f.n_stations) % folds == j, np.nan,
+            assert search.correlation_length(fitted.residual_correlation) == 0  # white: no margin
+            training = ff.Flights([f.with_columns(alpha=np.where(np.arange(f.n_stations) * folds // f.n_stations == j,
+                                                                 np.nan,
                                                                  f.columns["alpha"])) for f in flights])
             jobs.append(batch.Job(spec.problem(training, None), fitted.free_values, width=16))
         total = 0.0
         for j, refit in enumerate(batch.refit_many(jobs)):
             assert refit.ok, refit.error
             observed = full.observed(refit.result.free_values)[..., 0]
-            held = np.arange(observed.shape[1]) % folds == j
+            held = np.arange(observed.shape[1]) * folds // observed.shape[1] == j
             total += float(np.sum((np.asarray(full.data.measured)[..., 0] - observed)[:, held] ** 2))
         errors.append(total)
-    assert top.holdout_gain == pytest.approx(1.0 - errors[1] / errors[0], abs=0.02)
+    # Contiguous blocks are extrapolated from their neighbours: one correction is a
+    # little further from the refit than with interleaved folds (measured 0.182
+    # against 0.152 here; interleaved: within 0.02).
+    assert top.holdout_gain == pytest.approx(1.0 - errors[1] / errors[0], abs=0.04)
 
 
 # -- real data: a large-amplitude pendulum ----------------------------------------------------

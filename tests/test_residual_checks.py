@@ -143,9 +143,9 @@ def test_sd_check_compares_a_flight_with_the_others():
     residuals = {"a": {"alpha": loud}, "b": {"alpha": _noise(9)}, "c": {"alpha": _noise(10)}}
     fake = types.SimpleNamespace(flights=[types.SimpleNamespace(name=n) for n in residuals], residuals=residuals,
                                  model=ff.models.get("pitch-cubic"))
-    name, ratio, p, text = checks._sd(fake, "a", "alpha", loud, "a alpha")
+    name, ratio, p, text = checks._sd(fake, residuals, "a", "alpha", loud, "a alpha")
     assert ratio > 4 and p < 1e-8 and "other flights" in text
-    assert checks._sd(fake, "b", "alpha", residuals["b"]["alpha"], "b alpha")[2] > 0.5
+    assert checks._sd(fake, residuals, "b", "alpha", residuals["b"]["alpha"], "b alpha")[2] > 0.5
 
 
 NULL_CHECKS = {

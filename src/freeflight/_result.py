@@ -109,7 +109,10 @@ class FitResult:
     stations}}``, NaN where not measured), `warnings`, `start` (where the corrections
     started: ``"data"``, the model's data-based starting values, or ``"guess"``, the
     user's guess with data-based values for what it does not name), `start_values`
-    (``{free name: value}`` the corrections started from).
+    (``{free name: value}`` the corrections started from), `residual_model`
+    (``{channel: (AR order, lag-1 correlation)}`` of the residuals along the
+    stations) and `residual_correlation` (``{channel: autocorrelation at lags 0..L}``
+    of that model; ``[1.0]`` for white residuals), which the diagnosis whitens by.
     """
 
     problem: object
@@ -137,6 +140,7 @@ class FitResult:
     noise: Mapping[str, float] = dataclasses.field(default_factory=dict)
     noise_model: str = "common"
     residual_model: Mapping[str, tuple[int, float]] = dataclasses.field(default_factory=dict)
+    residual_correlation: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
     relaxations: int = 0
     notes: tuple[str, ...] = ()  # what the fitting did and said (a start set aside, a tightened integration), among `warnings`
     refits: tuple[tuple[int, str], ...] = ()  # (entry of `log`, why) where a refit from the solution began:
@@ -516,6 +520,8 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
         noise=types.MappingProxyType(_noise_levels(problem, float(stats.sd))),
         noise_model=problem.noise.kind,
         residual_model=types.MappingProxyType(residual_models),
+        residual_correlation=types.MappingProxyType(
+            {c: _readonly(np.trim_zeros(stats.correlation[:, i], "b")) for i, c in enumerate(problem.model.channel_names)}),
         start_values=types.MappingProxyType(dict(zip(layout.free, map(float, np.asarray(outcome.start)))))
         if np.all(np.isfinite(np.asarray(outcome.start, dtype=float))) else types.MappingProxyType({}),
     )

@@ -79,6 +79,7 @@ class Statistics:
     ar_order: np.ndarray | None = None  # (..., C) order of each channel's residual model
     lag1: np.ndarray | None = None  # (..., C) lag-1 autocorrelation of each channel's residuals
     stderr_dof: np.ndarray | None = None  # (..., p) degrees of freedom of each variance (n - p for white residuals)
+    correlation: np.ndarray | None = None  # (..., L + 1, C) each channel's residual autocorrelation at lags 0..L
 
     @property
     def n_free(self) -> int:
@@ -147,6 +148,7 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
         white = errors(covariance)
         order = lag1 = None
         stderr_dof = np.broadcast_to(dof[..., None], white.shape).astype(float)
+        correlation = None
         if layout is not None:
             shape = residuals.shape[:-1] + tuple(layout)
             r = residuals.reshape(shape)
@@ -174,12 +176,55 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
                     return _weighted_grams(diagonals[index][..., None], _relative(autocovariance, scaled))[..., 0]
 
                 chosen = np.any(order > 0, axis=-1)
+                correlation = _relative(autocovariance, False)
                 covariance = np.where(chosen[..., None, None], sandwich(autocovariance), covariance)
                 stderr_dof = np.where(chosen[..., None], _satterthwaite(jn, fits, order, variances, covariance,
                                                                         stderr_dof), stderr_dof)
         stderr = errors(covariance)
+    if correlation is None and order is not None:
+        correlation = np.ones(order.shape[:-1] + (1,) + order.shape[-1:])
     return Statistics(ssr, n_observations, dof, sd, covariance, stderr, ~undetermined, vt, ~keep, white, order, lag1,
-                      stderr_dof)
+                      stderr_dof, correlation)
+
+
+def series_correlation(e, max_order: int = 3) -> np.ndarray:
+    """The autocorrelation at lags 0..n-1 of one short series `e` ``(n,)`` (noise
+    left after a regression): its AR model of order 0..min(`max_order`, n // 10) by
+    BIC (Yule-Walker); ``[1.0]`` when that order is 0 (white)."""
+    e = np.asarray(e, dtype=float)
+    n = e.size
+    top = int(min(max_order, n // 10))
+    if top == 0 or not np.any(e):
+        return np.ones(1)
+    gamma = np.array([e[: n - k] @ e[k:] for k in range(top + 1)])[:, None] / n
+    phi, innovation = _levinson(gamma, top)
+    bic = n * np.log(np.maximum(innovation[:, 0], 1e-300)) + np.arange(top + 1) * np.log(n)
+    order = int(np.argmin(bic))
+    if order == 0:
+        return np.ones(1)
+    eta = np.concatenate([[0.0], np.arctanh([phi[k, k, 0] for k in range(1, order + 1)])])
+    return _autocovariance_of(eta, np.array([order]), n)[:, 0]
+
+
+def whiten(values, correlation) -> np.ndarray:
+    """``L^-1 values`` for `values` ``(n,)`` or ``(n, k)`` consecutive stations of
+    one channel whose residual autocorrelation at lags 0..L is `correlation` (a
+    `Statistics.correlation` column; ``[1]`` for white residuals, which come back
+    as they are): L the Cholesky factor of their Toeplitz correlation matrix. The
+    result is what independent-noise tests may be applied to (its noise is white
+    with the residuals' variance)."""
+    values = np.asarray(values, dtype=float)
+    correlation = np.asarray(correlation, dtype=float)
+    n = values.shape[0]
+    if correlation.size <= 1 or not np.any(correlation[1:]):
+        return values
+    column = np.zeros(n)
+    column[: min(n, correlation.size)] = correlation[:n]
+    lags = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+    from scipy.linalg import solve_triangular
+
+    factor = np.linalg.cholesky(column[lags] + 1e-12 * np.eye(n))
+    return solve_triangular(factor, values, lower=True)
 
 
 def _relative(autocovariance, scaled: bool):

@@ -28,6 +28,18 @@ specified model flags nothing in all but a fraction alpha of data sets.
   of freedom.
 
 The slope f' comes from the fitted motion integrated on a fine grid (`FitResult.predict`).
+
+**Colored residuals.** Neighbouring residuals are often correlated (colored noise,
+or model error); a test that assumes independence then flags the correlation itself.
+The regression checks (``bias``, ``phase-drift``, ``period-drift``,
+``roll-frequency``) are generalised least squares: the noise left after the check's
+own regression gets an AR model by BIC (`freeflight._statistics.series_correlation`)
+and the regression is whitened by it, so colored noise widens the test while the
+structure the check looks for, removed before the noise is estimated, is not taken
+for noise. ``sd``, ``runs``, ``ljung-box`` and ``amplitude`` look at the residuals
+whitened by the fit's own residual model (`FitResult.residual_correlation`, pooled
+over the flights): structure beyond the noise the fit allows for. With white
+residuals every check is the independent-noise one.
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ import math
 import numpy as np
 
 from .._errors import FreeflightError
+from .._statistics import series_correlation, whiten
 from .findings import Check
 from .stats import chi2_sf, f_sf, normal_sf, t_sf, t_two_sided
 
@@ -50,6 +63,7 @@ def residual_checks(result, alpha: float = 0.01) -> tuple[Check, ...]:
     """Every check of every flight and channel of `result` (a `FitResult`), flagged
     at the family-wise level `alpha`."""
     raw = []  # (name, flight, channel, statistic, p, text)
+    innovations = whitened_residuals(result)
     for flight in result.flights:
         slopes = _slopes(result, flight)
         for channel in result.model.channel_names:
@@ -59,15 +73,16 @@ def residual_checks(result, alpha: float = 0.01) -> tuple[Check, ...]:
             x = flight.x[measured]
             r = np.asarray(result.residuals[flight.name][channel])[measured]
             fitted = np.asarray(result.fitted[flight.name][channel])[measured]
+            e = innovations[flight.name][channel]
             where = f"{flight.name} {channel}"
-            found = [_sd(result, flight.name, channel, r, where), _bias(r, where), _runs(r, where),
-                     _ljung_box(r, where)]
+            found = [_sd(result, innovations, flight.name, channel, e, where), _bias(r, where), _runs(e, where),
+                     _ljung_box(e, where)]
             if slopes is not None:
                 grid, dense, slope = slopes[0], slopes[1][channel], slopes[2][channel]
                 slope_at = np.interp(x, grid, slope)
                 found += [_phase_drift(x, r, slope_at, dense, slope, where),
                           _period_drift(x, r, slope_at, where),
-                          _amplitude(fitted, r, slope_at, dense, slope, where)]
+                          _amplitude(fitted, e, slope_at, dense, slope, where)]
             found.append(_roll_frequency(result, flight.name, x, r, where))
             raw += [(c[0], flight.name, channel, *c[1:]) for c in found if c is not None]
     bound = alpha / max(len(raw), 1)
@@ -76,6 +91,19 @@ def residual_checks(result, alpha: float = 0.01) -> tuple[Check, ...]:
               text + ("" if p >= bound else " (flagged)"))
         for name, flight, channel, statistic, p, text in raw
     )
+
+
+def whitened_residuals(result) -> dict:
+    """``{flight: {channel: whitened residuals at the measured stations}}`` of
+    `result` (its own residuals where its residual model is white)."""
+    out = {}
+    for flight in result.flights:
+        out[flight.name] = {}
+        for channel in result.model.channel_names:
+            values = np.asarray(result.residuals[flight.name][channel])
+            out[flight.name][channel] = whiten(values[np.isfinite(values)],
+                                               result.residual_correlation.get(channel, (1.0,)))
+    return out
 
 
 def _slopes(result, flight):
@@ -96,18 +124,11 @@ def _p(value) -> str:
     return f"{value:.2g}"
 
 
-def _sd(result, flight, channel, r, where):
-    others = []
-    for f in result.flights:
-        if f.name != flight:
-            values = np.asarray(result.residuals[f.name][channel])
-            others.append(values[np.isfinite(values)])
+def _sd(result, innovations, flight, channel, r, where):
+    others = [innovations[f.name][channel] for f in result.flights if f.name != flight]
     label = "the other flights"
     if not others:  # a single flight: against its other channels
-        for c in result.model.channel_names:
-            if c != channel:
-                values = np.asarray(result.residuals[flight][c])
-                others.append(values[np.isfinite(values)])
+        others = [innovations[flight][c] for c in result.model.channel_names if c != channel]
         label = "the other channels"
     pooled = np.concatenate(others) if others else np.zeros(0)
     if pooled.size < 2:
@@ -122,13 +143,12 @@ def _sd(result, flight, channel, r, where):
 
 
 def _bias(r, where):
-    n = r.size
-    spread = float(np.std(r, ddof=1))
-    if spread == 0:
+    fit = _regression_t([np.ones(r.size)], r, 0)
+    if fit is None:
         return None
-    t = float(np.mean(r)) / (spread / math.sqrt(n))
-    p = t_two_sided(t, n - 1)
-    return ("bias", t, p, f"{where}: mean residual {np.mean(r):+.3g} (t = {t:.2f}, p = {_p(p)}), "
+    t, coef, dof = fit
+    p = t_two_sided(t, dof)
+    return ("bias", t, p, f"{where}: mean residual {coef[0]:+.3g} (t = {t:.2f}, p = {_p(p)}), "
             f"{'an offset of the channel or a trim not modelled' if p < 0.05 else 'no offset'}")
 
 
@@ -169,8 +189,19 @@ def _scaled_position(x):
     return (x - 0.5 * (x[-1] + x[0])) / (half if half > 0 else 1.0)
 
 
+def _whitened_regression(design, r, left):
+    """``(design, r)`` whitened by the noise the regression `left` (its residuals):
+    an AR model by BIC (`series_correlation`), so that a regression check on colored
+    noise is a generalised least-squares one; unchanged where that noise is white.
+    The noise is estimated under the check's alternative (its columns removed), so
+    the structure the check looks for is not taken for correlated noise."""
+    correlation = series_correlation(left)
+    return whiten(design, correlation), whiten(r, correlation)
+
+
 def _regression_t(columns, r, index):
-    """t-statistic of coefficient `index` of the least-squares fit of r on `columns`."""
+    """t-statistic of coefficient `index` of the (generalised) least-squares fit of
+    r on `columns` (`_whitened_regression`)."""
     design = np.column_stack(columns)
     n, k = design.shape
     if n <= k + 1:
@@ -179,6 +210,10 @@ def _regression_t(columns, r, index):
     if np.any(norms <= 1e-12 * max(norms.max(), 1e-300)):
         return None
     scaled = design / norms
+    coef, _, rank, singular = np.linalg.lstsq(scaled, r, rcond=None)
+    if rank < k or singular[-1] < 1e-8 * singular[0]:
+        return None
+    scaled, r = _whitened_regression(scaled, r, r - scaled @ coef)
     coef, _, rank, singular = np.linalg.lstsq(scaled, r, rcond=None)
     if rank < k or singular[-1] < 1e-8 * singular[0]:
         return None
@@ -261,7 +296,9 @@ def _roll_frequency(result, flight, x, r, where):
     if n <= 4:
         return None
     coef, *_ = np.linalg.lstsq(design, r, rcond=None)
-    explained = design @ coef
+    design, r = _whitened_regression(design, r, r - design @ coef)
+    whitened_coef, *_ = np.linalg.lstsq(design, r, rcond=None)
+    explained = design @ whitened_coef
     rest = float(np.sum((r - explained) ** 2))
     if rest <= 0:
         return None

@@ -9,18 +9,27 @@ to SSR1. It is accepted when all of these hold:
 2. the nested-model F-test is significant after a Bonferroni correction for the m
    candidates of the round::
 
-       F = ((SSR0 - SSR1) / k) / (SSR1 / (n - p0 - k)),   p = P(F(k, n - p0 - k) > F) < alpha / m
+       F = ((SSR0 - SSR1) / k) / (SSR1 / (n - p0 - k)) / inflation,   p = P(F(k, nu) > F) < alpha / m
 
-3. it lowers the BIC: ``delta_bic = BIC1 - BIC0 < 0``;
+   ``inflation`` is 1 for white residuals; for colored ones (the extended fit's
+   residual model, `FitResult.residual_model`) it is ``W_white / W``, the ratio of
+   the Wald statistics of the added unknowns with the white-noise covariance and
+   with the covariance that allows for the correlation (`wald_statistics`), and
+   ``nu = n - p0 - k`` is capped by the Satterthwaite degrees of freedom and by
+   the `effective_observations` less the unknowns;
+3. it lowers the BIC: ``delta_bic = BIC1 - BIC0 < 0`` (its likelihood part divided
+   by the same inflation);
 4. where the data allow held-out validation, it predicts held-out stations better:
    ``holdout_gain = 1 - E1 / E0 > 0``. E is the squared prediction error of K-fold
-   cross-validation (K = 5; fold j holds out every station whose index within its
-   flight is j mod 5; both models are refitted on the other stations by one
-   Gauss-Newton correction from their full-data solution, exact for a model linear
-   in its unknowns). Data with fewer than 15 measured stations in some flight and
-   channel are too short: the rule falls back to 1-3 and says so.
+   cross-validation (K = 5; fold j holds out the j-th contiguous fifth of each
+   flight's stations, and, where the extended fit's residuals are correlated, the
+   stations within their correlation length of it are left out of the training
+   set: h-block cross-validation; both models are refitted on the training stations
+   by one Gauss-Newton correction from their full-data solution, exact for a model
+   linear in its unknowns). Data with fewer than 15 measured stations in some
+   flight and channel are too short: the rule falls back to 1-3 and says so.
 
-Of the accepted candidates the one with the lowest p (then the lowest BIC) is
+Of the accepted candidates the one with the lowest BIC (then the lowest p) is
 adopted; the search repeats from its fit until no candidate passes or `max_rounds`
 rounds are done. The first round alone bounds the chance of any false finding on a
 correctly specified model by alpha (Bonferroni); each later round is reached only
@@ -100,7 +109,7 @@ def rule_text(alpha: float) -> str:
         f"(Bonferroni), (3) it lowers the BIC (delta_bic < 0) and (4) where the data allow held-out "
         f"validation ({HOLDOUT_FOLDS}-fold over the stations, at least {HOLDOUT_MIN_STATIONS} measured "
         f"stations per flight and channel), it predicts held-out stations better (holdout_gain > 0). "
-        f"The accepted candidate with the lowest p-value (then BIC) is adopted and the search repeats "
+        f"The accepted candidate with the lowest BIC (then p-value) is adopted and the search repeats "
         f"from the extended fit until no candidate is accepted."
     )
 
@@ -164,7 +173,7 @@ def diagnose(
     _report(progress, 1, 1, f"fit of {model.name}")
     checks = residual_checks(base, alpha)
     usable = tuple(e for e in chosen if _applies(e, problem))
-    folds = _folds(problem)
+    folds = _Folds.of(problem)
     notes = []
     if folds is None:
         notes.append(f"data too short for held-out validation (fewer than {HOLDOUT_MIN_STATIONS} measured "
@@ -233,7 +242,7 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
         except FreeflightError as error:
             prepared.append((extension, candidate, None, None, f"could not be set up: {error}"))
             continue
-        prepared.append((extension, candidate, new_spec, len(jobs), ""))
+        prepared.append((extension, candidate, new_spec, len(jobs), dict(zip(problem.layout.free, map(float, start)))))
         jobs.append(Job(problem, start, label=candidate.label or extension.name, width=width))
     total = len(prepared)
     done = [0]
@@ -246,16 +255,15 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     for _ in range(total - len(jobs)):
         advance("not set up")
     m = total
-    before_error = _holdout_error(current, folds)
     results = []
-    for extension, candidate, new_spec, index, error in prepared:
-        refit = refits[index] if index is not None else Refit(None, error=error)
+    for extension, candidate, new_spec, index, null in prepared:
+        refit = refits[index] if index is not None else Refit(None, error=null)
         finding = _judge(extension, candidate, current, refit, m=m, alpha=alpha, folds=folds,
-                         before_error=before_error)
+                         null=null if index is not None else {})
         results.append((finding, new_spec, refit))
     eligible = [item for item in results if item[0].accepted]
     if eligible:
-        best = min(eligible, key=lambda item: (item[0].p_value, item[0].delta_bic))
+        best = min(eligible, key=lambda item: (item[0].delta_bic, item[0].p_value))
         runner_up = ("passed the rule but another candidate was better",)
         results = [(dataclasses.replace(f, accepted=f is best[0],
                                         notes=f.notes + (runner_up if f.accepted and f is not best[0] else ())),
@@ -288,15 +296,59 @@ def _candidate_start(problem, before, candidate):
     return np.array(values)
 
 
-def _folds(problem):
-    """Fold index of every residual entry (flattened like the residual vector) and the
-    measured mask, or None if some flight and channel is too short."""
-    mask = np.asarray(problem.data.mask) > 0
-    if mask.sum(axis=1).min() < HOLDOUT_MIN_STATIONS:
-        return None
-    stations = np.arange(mask.shape[1])[None, :, None]
-    fold = np.broadcast_to(stations % HOLDOUT_FOLDS, mask.shape)
-    return fold.ravel(), mask.ravel()
+class _Folds:
+    """The held-out validation's folds of one problem, by margin (see `at`)."""
+
+    def __init__(self, mask):
+        self.mask = mask
+        self._at, self._errors = {}, {}
+
+    @classmethod
+    def of(cls, problem):
+        """The folds of `problem`, or None if some flight and channel is too short."""
+        mask = np.asarray(problem.data.mask) > 0
+        return None if mask.sum(axis=1).min() < HOLDOUT_MIN_STATIONS else cls(mask)
+
+    def at(self, margin: int):
+        """``[(train, held)]`` boolean masks of the residual vector, one pair per fold.
+
+        Contiguous blocks: fold j holds out the j-th fifth of each flight's measured
+        stations of a channel. With a `margin` (in stations), the stations that close
+        to a held-out block are left out of its training set too (h-block
+        cross-validation: Burman, Chow & Nolan 1994), so that correlated training
+        noise does not carry the held-out noise."""
+        if margin not in self._at:
+            mask = self.mask
+            rank = np.cumsum(mask, axis=1) - 1
+            fold = np.where(mask, rank * HOLDOUT_FOLDS // np.maximum(mask.sum(axis=1, keepdims=True), 1), -1)
+            out = []
+            for j in range(HOLDOUT_FOLDS):
+                held = mask & (fold == j)
+                first = np.min(np.where(held, rank, rank.shape[1]), axis=1, keepdims=True)
+                last = np.max(np.where(held, rank, -1), axis=1, keepdims=True)
+                near = (rank >= first - margin) & (rank <= last + margin)
+                out.append(((mask & ~held & ~near).ravel(), held.ravel()))
+            self._at[margin] = out
+        return self._at[margin]
+
+    def error(self, refit, margin: int):
+        """`_holdout_error` of `refit` at `margin`, kept for `refit` (the current fit
+        of a round, judged against every candidate)."""
+        key = (id(refit), margin)
+        if key not in self._errors:
+            self._errors[key] = (refit, _holdout_error(refit, self.at(margin)))
+        return self._errors[key][1]
+
+
+def correlation_length(correlation) -> int:
+    """The largest lag (in stations) at which some channel's residual autocorrelation
+    is 0.1 or more: 0 for white residuals."""
+    longest = 0
+    for values in correlation.values():
+        values = np.abs(np.asarray(values, dtype=float))
+        below = np.flatnonzero(values[1:] < 0.1)
+        longest = max(longest, int(below[0]) if below.size else values.size - 1)
+    return longest
 
 
 def _holdout_error(refit, folds):
@@ -306,11 +358,9 @@ def _holdout_error(refit, folds):
     every unknown)."""
     if folds is None or refit.residuals is None or refit.jacobian is None:
         return None
-    fold, mask = folds
     residuals, jacobian = np.asarray(refit.residuals), np.asarray(refit.jacobian)
     total = 0.0
-    for j in range(HOLDOUT_FOLDS):
-        train, held = mask & (fold != j), mask & (fold == j)
+    for train, held in folds:
         if not held.any():
             continue
         design = jacobian[train]
@@ -326,7 +376,7 @@ def _holdout_error(refit, folds):
     return total
 
 
-def _judge(extension, candidate, current, refit, *, m, alpha, folds, before_error) -> Finding:
+def _judge(extension, candidate, current, refit, *, m, alpha, folds, null) -> Finding:
     before = current.result
     effect = extension.name
     label = candidate.label or effect
@@ -345,12 +395,18 @@ def _judge(extension, candidate, current, refit, *, m, alpha, folds, before_erro
     if k <= 0 or dof <= 0:
         notes.append("adds no unknowns to the current fit" if k <= 0 else "no degrees of freedom left")
     else:
-        p_value = _f_test(before.ssr, after.ssr, k, dof)
-        try:
-            delta_bic = after.bic - before.bic
-        except ValueError:  # log of a zero sum of squares: exact data
-            delta_bic = -math.inf if after.ssr < before.ssr else math.inf
-    after_error = _holdout_error(refit, folds) if refit.ok else None
+        p_value, delta_bic, inflation = _nested_test(before, after, added, null, k)
+        if inflation is None:
+            notes.append("an added unknown has no standard error (undetermined): no test")
+        elif inflation > 1.0 + 1e-9:
+            notes.append(f"colored residuals: the F statistic and the likelihood part of delta BIC divided by "
+                         f"{inflation:.3g}, the variance inflation of the added unknowns")
+    # The margin of the held-out blocks is the extended fit's correlation length: a
+    # candidate that explains the structure leaves white residuals (margin 0); on
+    # colored noise both fits keep their correlation and the margin keeps it out.
+    margin = correlation_length(after.residual_correlation) if refit.ok else 0
+    after_error = folds.error(refit, margin) if (refit.ok and folds is not None) else None
+    before_error = folds.error(current, margin) if folds is not None else None
     gain = None
     if before_error is not None and after_error is not None and before_error > 0:
         gain = 1.0 - after_error / before_error
@@ -386,9 +442,93 @@ def _judge(extension, candidate, current, refit, *, m, alpha, folds, before_erro
                    cause, before, after, after.converged, label, tuple(notes))
 
 
-def _f_test(ssr0, ssr1, k, dof) -> float:
-    """p-value of the nested-model F-test (1 when the extension does not improve)."""
+def _nested_test(before, after, added, null, k):
+    """``(p, delta_bic, inflation)`` of extending `before` to `after` by the unknowns
+    `added` (`null`: their values that reproduce `before`).
+
+    The nested-model F-test and the BIC difference of independent noise, corrected
+    for colored residuals: the F statistic and the likelihood part of the BIC
+    difference are divided by ``inflation = W_white / W``, the ratio of the Wald
+    statistics of the added unknowns with the white-noise covariance and with the
+    fit's covariance, which allows for the residuals' correlation (`wald_statistics`;
+    1 for white residuals, where nothing changes). The F-test's denominator degrees
+    of freedom are ``n - p`` of `after`, at most its Satterthwaite degrees of freedom
+    and its `effective_observations` less its unknowns. ``inflation`` None: an added
+    unknown has no standard error, and p is NaN."""
+    statistics = wald_statistics(after, added, null)
+    if statistics is None:
+        return math.nan, math.nan, None
+    colored, white, dof = statistics
+    usable = math.isfinite(colored) and math.isfinite(white) and colored > 0 and white > 0
+    inflation = max(white / colored, 1.0) if usable else 1.0  # exact data: nothing to inflate
+    n_dof = after.n_observations - after.n_free
+    statistic = _f_statistic(before.ssr, after.ssr, k, n_dof) / inflation
+    p = f_sf(statistic, k, max(min(dof, n_dof), 1.0)) if math.isfinite(statistic) else 0.0
+    try:
+        likelihood = after.bic - before.bic - k * math.log(after.n_observations)
+        delta_bic = likelihood / inflation + k * math.log(after.n_observations)
+    except ValueError:  # log of a zero sum of squares: exact data
+        delta_bic = -math.inf if after.ssr < before.ssr else math.inf
+    return p, delta_bic, inflation
+
+
+def wald_statistics(after, added, null) -> tuple[float, float, float]:
+    """``(W, W_white, nu)``: the Wald statistics of the contrasts that the unknowns
+    `added` take their null values, on the extended fit `after`, with its covariance
+    (which allows for colored residuals) and with the white-noise one, and the
+    degrees of freedom of its variances (the smallest Satterthwaite ones of the
+    unknowns involved, at most `effective_observations` less the unknowns).
+
+    An added per-flight value whose shared value `after` still fits is tested
+    against it (``C3[run582] - C3``); any other against `null`. ``W = d^T (R C
+    R^T)^-1 d`` for the k contrasts d. NaN where an unknown involved has no standard
+    error (None then); W NaN where the covariance of the contrasts is singular
+    (exact data)."""
+    free = list(after.free)
+    rows, values, involved = [], [], []
+    for name in added:
+        row = np.zeros(len(free))
+        row[free.index(name)] = 1.0
+        value = after.parameters[name].value - null.get(name, 0.0)
+        base, flight = split_name(name)
+        involved.append(name)
+        if flight is not None and base in free:
+            row[free.index(base)] -= 1.0
+            value = after.parameters[name].value - after.parameters[base].value
+            involved.append(base)
+        rows.append(row)
+        values.append(value)
+    parameters = [after.parameters[n] for n in involved]
+    if not rows or any(p.stderr is None or not math.isfinite(p.stderr) for p in parameters):
+        return None
+    contrast, d = np.array(rows), np.array(values)
+    jacobian = np.asarray(after.jacobian)
+    noise = after.sd**2 if after.problem.noise.estimated else 1.0
+    white = noise * np.linalg.pinv(jacobian.T @ jacobian)
+    out = []
+    for covariance in (np.asarray(after.covariance), white):
+        try:
+            out.append(float(d @ np.linalg.solve(contrast @ covariance @ contrast.T, d)))
+        except np.linalg.LinAlgError:
+            out.append(math.nan)
+    dof = min(p.stderr_dof or (after.n_observations - after.n_free) for p in parameters)
+    return out[0], out[1], min(dof, effective_observations(after) - after.n_free)
+
+
+def effective_observations(result) -> float:
+    """The number of measured values `result` fits, divided by the variance
+    inflation of a mean of its most correlated channel's residuals (``1 + 2 sum_k
+    rho_k``; AR(1) of lag-1 correlation 0.9: 19): how many independent values the
+    data are worth. The Wald test's degrees of freedom never exceed it minus the
+    unknowns: Satterthwaite's, from the spread of the residual model's estimates
+    alone, were measured to give 5% false findings on AR(1) 0.9 null data."""
+    inflation = max([1.0] + [1.0 + 2.0 * float(np.sum(np.asarray(values, dtype=float)[1:]))
+                             for values in result.residual_correlation.values()])
+    return result.n_observations / max(inflation, 1.0)
+
+
+def _f_statistic(ssr0, ssr1, k, dof) -> float:
+    """The nested-model F statistic (inf for a zero sum of squares after)."""
     if ssr1 <= 0:
-        return 0.0 if ssr0 > 0 else 1.0
-    statistic = max(ssr0 - ssr1, 0.0) / k / (ssr1 / dof)
-    return f_sf(statistic, k, dof)
+        return math.inf if ssr0 > 0 else 0.0
+    return max(ssr0 - ssr1, 0.0) / k / (ssr1 / dof)
