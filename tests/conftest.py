@@ -41,7 +41,7 @@ def pytest_unconfigure(config):
 #: Files that take longest, run first (pytest-xdist hands whole files to the workers
 #: in collection order: the longest last would leave one worker finishing alone).
 FIRST = ("test_notebooks.py", "test_diagnose_hidden_effects.py", "test_noise.py", "test_profile.py", "test_batch.py",
-         "test_fit_behaviour.py", "test_output_error.py")
+         "test_fit_behaviour.py", "test_output_error.py", "test_diagnose_colored.py")
 
 
 def pytest_collection_modifyitems(config, items):

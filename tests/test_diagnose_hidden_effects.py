@@ -302,5 +302,5 @@ def test_real_pendulum_has_a_softening_static_moment():
     c4 = diagnosis.findings[0].parameters["C4"]["value"]
     assert 3 * SIN_SERIES_C4 < c4 < SIN_SERIES_C4 / 3, (c4, SIN_SERIES_C4)
     assert diagnosis.findings[0].sd_after < 0.5 * diagnosis.base.sd
-    # Real residuals are not white: the diagnosis says its p-values are optimistic.
-    assert any("autocorrelated" in note for note in diagnosis.notes)
+    # Real residuals are not white: the diagnosis says what its final fit leaves unexplained.
+    assert any("autocorrelated" in text or "structure remains" in text for text in diagnosis.remaining)

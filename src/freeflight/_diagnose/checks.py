@@ -190,13 +190,23 @@ def _scaled_position(x):
 
 
 def _whitened_regression(design, r, left):
-    """``(design, r)`` whitened by the noise the regression `left` (its residuals):
+    """``(design, r, correlation)``: `design` and `r` whitened by the noise the regression `left` (its residuals):
     an AR model by BIC (`series_correlation`), so that a regression check on colored
     noise is a generalised least-squares one; unchanged where that noise is white.
     The noise is estimated under the check's alternative (its columns removed), so
     the structure the check looks for is not taken for correlated noise."""
     correlation = series_correlation(left)
-    return whiten(design, correlation), whiten(r, correlation)
+    return whiten(design, correlation), whiten(r, correlation), correlation
+
+
+def _effective_dof(n, k, correlation) -> float:
+    """Degrees of freedom of a regression check on noise of this `correlation`: the
+    stations divided by the variance inflation of their mean (``1 + 2 sum rho``),
+    less the `k` columns; ``n - k`` for white noise. The estimated correlation is
+    uncertain, and the t-test of the whitened regression with ``n - k`` flagged 8 of
+    40 AR(1) 0.9 null data sets at 120 stations."""
+    inflation = max(1.0 + 2.0 * float(np.sum(np.asarray(correlation)[1:])), 1.0)
+    return max(n / inflation - k, 1.0)
 
 
 def _regression_t(columns, r, index):
@@ -213,7 +223,7 @@ def _regression_t(columns, r, index):
     coef, _, rank, singular = np.linalg.lstsq(scaled, r, rcond=None)
     if rank < k or singular[-1] < 1e-8 * singular[0]:
         return None
-    scaled, r = _whitened_regression(scaled, r, r - scaled @ coef)
+    scaled, r, correlation = _whitened_regression(scaled, r, r - scaled @ coef)
     coef, _, rank, singular = np.linalg.lstsq(scaled, r, rcond=None)
     if rank < k or singular[-1] < 1e-8 * singular[0]:
         return None
@@ -223,7 +233,7 @@ def _regression_t(columns, r, index):
         return None
     inverse = np.linalg.inv(scaled.T @ scaled)
     t = coef[index] / math.sqrt(variance * inverse[index, index])
-    return float(t), coef / norms, n - k
+    return float(t), coef / norms, _effective_dof(n, k, correlation)
 
 
 def _period(dense, slope):
@@ -296,37 +306,58 @@ def _roll_frequency(result, flight, x, r, where):
     if n <= 4:
         return None
     coef, *_ = np.linalg.lstsq(design, r, rcond=None)
-    design, r = _whitened_regression(design, r, r - design @ coef)
+    design, r, correlation = _whitened_regression(design, r, r - design @ coef)
     whitened_coef, *_ = np.linalg.lstsq(design, r, rcond=None)
     explained = design @ whitened_coef
     rest = float(np.sum((r - explained) ** 2))
     if rest <= 0:
         return None
     statistic = (float(explained @ explained) / 2.0) / (rest / (n - 2))
-    p = f_sf(statistic, 2, n - 2)
+    p = f_sf(statistic, 2, _effective_dof(n, 2, correlation))
     return ("roll-frequency", statistic, p, f"{where}: residual at the roll frequency, amplitude "
             f"{np.hypot(*coef):.3g} (F = {statistic:.3g}, p = {_p(p)})"
             f"{': a trim or roll effect not modelled' if p < 0.05 else ''}")
 
 
-def autocorrelation_note(result, alpha: float = 0.01) -> str | None:
-    """A warning sentence when the residuals of `result` are autocorrelated (Ljung-Box,
-    Bonferroni over flights and channels), else None: the F-test p-values assume
-    independent noise and overstate significance when they are not."""
-    found = []
-    for flight in result.flights:
-        for channel in result.model.channel_names:
-            values = np.asarray(result.residuals[flight.name][channel])
-            r = values[np.isfinite(values)]
-            if r.size >= MIN_STATIONS:
-                check = _ljung_box(r, f"{flight.name} {channel}")
-                if check is not None:
-                    found.append((check[2], f"{flight.name} {channel}"))
-    if not found:
-        return None
-    p, where = min(found)
-    if p >= alpha / len(found):
-        return None
-    return (f"the residuals of the final fit are autocorrelated (Ljung-Box p = {p:.2g} for {where}): structure "
-            "remains that no candidate explained, and the p-values, which assume independent noise, overstate "
-            "the significance of the findings")
+def adequacy(result, alpha: float = 0.01) -> tuple[str, ...]:
+    """What the final fit of a diagnosis leaves unexplained, in data terms (empty
+    when nothing): the residual checks of `result` that flag (which flight and
+    channel, what signature, and where along the path its residuals are largest),
+    an autocorrelation the residual model had to allow for (colored noise or smooth
+    model error: the data do not tell which), and, with known sigmas, residuals
+    larger than the stated noise (chi-square test)."""
+    out = []
+    for check in residual_checks(result, alpha):
+        if check.flagged:
+            out.append(f"structure remains that no candidate explains: {check.text.replace(' (flagged)', '')}; "
+                       f"{_where_along(result, check.flight, check.channel)}")
+    for channel, (order, lag1) in result.residual_model.items():
+        if order > 0:
+            out.append(f"the residuals of the final fit are autocorrelated along the stations in {channel} "
+                       f"(AR({order}), lag-1 correlation {lag1:.2f}): colored noise or smooth model error that no "
+                       "candidate explains (the data do not tell which); the tests allowed for the correlation")
+    chi_square = getattr(result, "chi_square", None)
+    if chi_square is not None and not result.problem.noise.estimated:
+        dof = max(result.n_observations - result.n_free, 1)
+        p = chi2_sf(float(chi_square), dof)
+        if p < alpha:
+            out.append(f"the residuals are larger than the stated noise (reduced chi-square {chi_square / dof:.3g}, "
+                       f"p = {_p(p)}): a cause no candidate explains, or sigmas stated too small")
+    return tuple(out)
+
+
+def _where_along(result, flight, channel) -> str:
+    """Where along the path the residuals of `flight` and `channel` are largest: the
+    fifth of its measured stations with the largest mean square, as a sentence."""
+    values = np.asarray(result.residuals[flight][channel])
+    measured = np.isfinite(values)
+    x, r = result.flights[flight].x[measured], values[measured]
+    blocks = [b for b in np.array_split(np.arange(r.size), 5) if b.size]
+    if len(blocks) < 2:
+        return "too few stations to say where"
+    power = [float(np.mean(r[b] ** 2)) for b in blocks]
+    k = int(np.argmax(power))
+    overall = float(np.mean(r**2))
+    ratio = power[k] / overall if overall > 0 else math.nan
+    return (f"its residuals are largest between x = {x[blocks[k][0]]:.4g} and {x[blocks[k][-1]]:.4g} "
+            f"({ratio:.2g} times their mean square)")

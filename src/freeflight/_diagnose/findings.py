@@ -19,6 +19,11 @@ import numpy as np
 from .._io import provenance
 from .._text import cell, number
 
+#: Candidates whose BIC comes within this of the adopted one's are its rivals: the
+#: data do not tell them apart (2: "not worth more than a bare mention", Kass &
+#: Raftery 1995).
+RIVAL_MARGIN = 2.0
+
 
 def _plain(value):
     """JSON-ready: NaN/inf -> None, numpy scalars -> Python, mappings and tuples walked."""
@@ -75,7 +80,12 @@ class Finding:
     - `before`, `after`: the fits without and with it (`after` None if the refit failed);
     - `converged`: whether the extended refit converged;
     - `label`: a short name of the candidate (``"C3[run582]"``);
-    - `notes`: why it was or was not accepted, and anything unusual.
+    - `notes`: why it was or was not accepted, and anything unusual;
+    - `rivals`: the other candidates of its round whose BIC came within
+      `RIVAL_MARGIN` of its own: the data do not tell them apart (set for the
+      adopted finding);
+    - `moved`: ``{name: shift in standard errors}`` of the unknowns shared with the
+      fit before it that moved by more than one standard error when it was adopted.
     """
 
     effect: str
@@ -93,6 +103,8 @@ class Finding:
     converged: bool
     label: str = ""
     notes: tuple[str, ...] = ()
+    rivals: tuple[str, ...] = ()
+    moved: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return _plain({
@@ -109,6 +121,8 @@ class Finding:
             "accepted": self.accepted,
             "converged": self.converged,
             "notes": list(self.notes),
+            "rivals": list(self.rivals),
+            "moved": dict(self.moved),
         })
 
     def _row(self) -> str:
@@ -137,7 +151,11 @@ class Diagnosis:
     - `rule`: the acceptance rule, in words;
     - `alpha`: the family-wise significance level;
     - `notes`: anything that changed how the rule was applied (e.g. data too short
-      for held-out validation).
+      for held-out validation);
+    - `remaining`: what the final fit leaves unexplained, in data terms (flagged
+      checks with the flight, channel and place; autocorrelated residuals; residuals
+      above stated sigmas); empty when the final fit is adequate. Findings beside a
+      non-empty `remaining` explain the data in part only.
     """
 
     base: object
@@ -148,6 +166,7 @@ class Diagnosis:
     rule: str
     alpha: float
     notes: tuple[str, ...] = ()
+    remaining: tuple[str, ...] = ()
 
     @property
     def flagged(self) -> tuple[Check, ...]:
@@ -174,6 +193,15 @@ class Diagnosis:
         else:
             lines += ["No extension passed the rule: the model explains the data as far as these "
                       "candidates can tell.", ""]
+        lines += ["### What the final fit leaves unexplained", ""]
+        if self.remaining:
+            if self.findings:
+                lines += ["The findings above explain the data in part only:", ""]
+            lines += [f"- {text}" for text in self.remaining]
+        else:
+            lines += ["- nothing: its residual checks flag nothing at the "
+                      f"{self.alpha:g} family-wise level and its residuals are white"]
+        lines += [""]
         flagged = self.flagged
         lines += ["### Residual checks of the base fit", ""]
         if flagged:
@@ -192,7 +220,7 @@ class Diagnosis:
         return self.summary()
 
     def to_dict(self) -> dict:
-        """``{"base", "findings", "final", "checks", "rule", "candidates", "alpha", "notes"}``."""
+        """``{"base", "findings", "final", "checks", "rule", "candidates", "alpha", "notes", "remaining"}``."""
         return _plain({
             "base": self.base.to_dict(),
             "findings": [f.to_dict() for f in self.findings],
@@ -202,6 +230,7 @@ class Diagnosis:
             "candidates": [[f.to_dict() for f in tried] for tried in self.candidates],
             "alpha": self.alpha,
             "notes": list(self.notes),
+            "remaining": list(self.remaining),
             "provenance": provenance(self.base.flights),
         })
 

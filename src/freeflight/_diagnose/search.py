@@ -56,8 +56,8 @@ from .._problem import Problem
 from . import extensions as registry
 from .._fit import fit
 from .batch import Job, Refit, padded_size, refit_many
-from .checks import autocorrelation_note, residual_checks
-from .findings import Diagnosis, Finding
+from .checks import adequacy, residual_checks
+from .findings import RIVAL_MARGIN, Diagnosis, Finding
 from .stats import f_sf
 from .variants import extended
 
@@ -188,7 +188,7 @@ def diagnose(
         if not current.ok:
             break
         tried = _round(usable, current_spec, current, flights, integrator, folds, alpha, progress, round_index,
-                       notes, width)
+                       notes, width, checks)
         if not tried:
             break
         rounds.append(tuple(finding for finding, _, _ in tried))
@@ -197,11 +197,10 @@ def diagnose(
             break
         finding, current_spec, current = accepted[0]
         findings.append(finding)
-    leftover = autocorrelation_note(current.result, alpha)
-    if leftover is not None:
-        notes.append(leftover)
+    remaining = adequacy(current.result, alpha) if current.ok else ()
     return Diagnosis(base=base, final=current.result, findings=tuple(findings), candidates=tuple(rounds),
-                     checks=checks, rule=rule_text(alpha), alpha=alpha, notes=tuple(dict.fromkeys(notes)))
+                     checks=checks, rule=rule_text(alpha), alpha=alpha, notes=tuple(dict.fromkeys(notes)),
+                     remaining=remaining)
 
 
 def _report(progress, done, total, label):
@@ -216,7 +215,7 @@ def _applies(extension, problem) -> bool:
         return False
 
 
-def _round(usable, spec, current, flights, integrator, folds, alpha, progress, round_index, notes, width):
+def _round(usable, spec, current, flights, integrator, folds, alpha, progress, round_index, notes, width, checks):
     """Try every candidate of every extension from `current`; returns
     ``[(finding, spec, refit)]``, accepted ones first (best first)."""
     before = current.result
@@ -268,9 +267,42 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
         results = [(dataclasses.replace(f, accepted=f is best[0],
                                         notes=f.notes + (runner_up if f.accepted and f is not best[0] else ())),
                     s, r) for f, s, r in results]
+        index = next(i for i, item in enumerate(results) if item[0].accepted)
+        results[index] = (_attributed(results[index][0], [f for f, _, _ in results], checks),) + results[index][1:]
     # Accepted first, then by p-value (failed refits last), for the reader of the table.
     results.sort(key=lambda item: (not item[0].accepted, math.isnan(item[0].p_value), item[0].p_value))
     return results
+
+
+def _attributed(finding, tried, checks) -> Finding:
+    """The adopted `finding` with what a reviewer asks next: its rivals (candidates
+    of the round whose BIC came within `RIVAL_MARGIN`: the data do not decide
+    between them), the shared unknowns it moved by more than a standard error, and
+    whether it moves a flight that the base fit's checks cleared while they flagged
+    another."""
+    rivals = tuple(f.label for f in tried if f is not finding and f.after is not None and f.converged
+                   and math.isfinite(f.delta_bic) and f.delta_bic - finding.delta_bic < RIVAL_MARGIN)
+    before, after = finding.before, finding.after
+    moved = {}
+    for name in before.free:
+        old = before.parameters[name]
+        if old.flight is None and name in after.parameters and old.stderr:
+            shift = (after.parameters[name].value - old.value) / old.stderr
+            if abs(shift) > 1.0:
+                moved[name] = float(shift)
+    cause, notes = finding.cause, list(finding.notes)
+    if rivals:
+        cause += (f"; but the data do not tell it from {', '.join(rivals)} (BIC within {RIVAL_MARGIN:g}): "
+                  "the cause is not determined")
+    if moved:
+        cause += "; it moves the shared " + ", ".join(f"{n} by {v:+.1f} standard errors" for n, v in moved.items())
+    flagged = {c.flight for c in checks if c.flagged}
+    flights = set(before.flights.names)
+    if finding.target in flights and flagged and finding.target not in flagged:
+        notes.append(f"it changes {finding.target}, which the base fit's residual checks cleared; they flagged "
+                     f"{', '.join(sorted(flagged))}")
+        cause += f" (the residual checks flagged {', '.join(sorted(flagged))}, not {finding.target})"
+    return dataclasses.replace(finding, rivals=rivals, moved=moved, cause=cause, notes=tuple(notes))
 
 
 def _candidate_start(problem, before, candidate):

@@ -1,0 +1,126 @@
+"""Discovery on residuals as real data have them: colored noise, effects hidden in one
+flight, causes outside the registry.
+
+Data from the independent SciPy reference (`reference_equations`), never from
+freeflight. The measures of the discovery issue:
+
+- a correctly specified model under AR(1) noise of lag-1 correlation 0.9 (four
+  Gemini flights of 120 stations, 0.5 deg) gives a finding in at most 5% of 40 seeds
+  (measured: 1 of 40; the independent-noise rule found something in 4 of 4), and its
+  final fit says its residuals are colored;
+- a 4% smaller C3 hidden in run584 at 0.5 deg is found in at least 5 of 6 seeds
+  (measured 6 of 6) and never given to another flight without run584 named as its
+  rival;
+- causes outside the registry (run584's stations recorded 3 ft short from x = 100
+  ft on; a bias of run584 drifting to 2 deg) get no confident registry cause:
+  either no finding and the structure described where it is, or findings that say
+  they explain the data in part only.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import freeflight as ff
+import reference_equations as ref
+from problems import GEMINI, GEMINI_FLIGHTS, gemini_flights
+
+DENSE = np.linspace(5.0, 200.0, 120)
+STATIONS = np.linspace(5.0, 200.0, 24)
+NOISE = 0.5
+
+
+def _ar1(rng, size, rho):
+    out = np.empty(size)
+    out[0] = rng.standard_normal()
+    for i in range(1, size):
+        out[i] = rho * out[i - 1] + np.sqrt(1 - rho**2) * rng.standard_normal()
+    return out
+
+
+@pytest.fixture(scope="module")
+def clean_dense():
+    return {n: ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a, "dalpha0": d}, DENSE)
+            for n, (a, d) in GEMINI_FLIGHTS.items()}
+
+
+def _diagnose(flights):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        return ff.diagnose("pitch-cubic", flights)
+
+
+def test_colored_noise_gives_no_findings_and_says_it_is_colored(clean_dense):
+    diagnoses = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        flights = ff.Flights([ff.Flight(n, DENSE, {"alpha": clean_dense[n] + NOISE * _ar1(rng, DENSE.size, 0.9)})
+                              for n in GEMINI_FLIGHTS])
+        diagnoses.append(_diagnose(flights))
+    found = [(seed, [f.label for f in d.findings]) for seed, d in enumerate(diagnoses) if d.findings]
+    assert len(found) <= 2, found  # 5% of 40
+    # The base checks allow for the correlation: they rarely flag (measured 0 of 10
+    # with independent-noise tests flagging every seed before).
+    flagged = [seed for seed, d in enumerate(diagnoses) if d.flagged]
+    assert len(flagged) <= 4, [(s, [c.text for c in diagnoses[s].flagged]) for s in flagged]
+    colored = [d for d in diagnoses if any("autocorrelated" in text for text in d.remaining)]
+    assert len(colored) >= 36
+    assert all(d.base.residual_model["alpha"][0] >= 1 for d in diagnoses)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_flight_specific_c3_is_found_in_its_flight_or_the_rival_is_named(seed):
+    flights = gemini_flights(seed=seed, noise=NOISE, stations=24, overrides={"run584": {"C3": 0.96 * GEMINI["C3"]}})
+    diagnosis = _diagnose(flights)
+    assert diagnosis.findings, diagnosis.summary()
+    top = diagnosis.findings[0]
+    assert top.label == "C3[run584]" or "C3[run584]" in top.rivals, diagnosis.summary()
+    if top.label == "C3[run584]":
+        assert top.parameters["C3[run584]"]["value"] < GEMINI["C3"]
+    assert set(top.to_dict()) >= {"rivals", "moved"}
+
+
+def _offset_or_drift(seed, kind):
+    rng = np.random.default_rng(seed)
+    flights = []
+    for name, (a0, da0) in GEMINI_FLIGHTS.items():
+        x_true = np.where(STATIONS >= 100, STATIONS + 3.0, STATIONS) if (kind == "offset" and name == "run584") \
+            else STATIONS
+        alpha = ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a0, "dalpha0": da0}, x_true)
+        if kind == "drift" and name == "run584":
+            alpha = alpha + 2.0 * (STATIONS - STATIONS[0]) / (STATIONS[-1] - STATIONS[0])
+        flights.append(ff.Flight(name, STATIONS, {"alpha": alpha + rng.normal(0.0, NOISE, STATIONS.size)}))
+    return ff.Flights(flights)
+
+
+@pytest.mark.parametrize("kind", ["offset", "drift"])
+@pytest.mark.parametrize("seed", range(3))
+def test_a_cause_outside_the_registry_gets_no_confident_registry_name(kind, seed):
+    diagnosis = _diagnose(_offset_or_drift(seed, kind))
+    for finding in diagnosis.findings:  # a finding must say it explains the data in part only
+        assert diagnosis.remaining or finding.rivals, diagnosis.summary()
+    if kind == "offset":
+        # measured: no finding, and the structure named at run584 from x ~ 90 to 124 ft
+        assert not diagnosis.findings, diagnosis.summary()
+        where = [text for text in diagnosis.remaining if "run584 alpha" in text]
+        assert where and "largest between x = 89.78 and 123.7" in where[0], diagnosis.remaining
+        assert "no candidate explains" in where[0]
+    else:
+        assert diagnosis.remaining, diagnosis.summary()
+
+
+def test_checks_of_colored_noise_are_generalised_least_squares():
+    """A bias check on AR(1) 0.9 noise alone: the independent-noise t-test would flag
+    (|t| ~ 4 typical at 120 stations); the whitened one stays calibrated; a real
+    offset of the same noise is still seen."""
+    from freeflight._diagnose import checks
+
+    flags, seen = 0, 0
+    for seed in range(40):
+        e = 0.5 * _ar1(np.random.default_rng(100 + seed), 120, 0.9)
+        flags += checks._bias(e, "f alpha")[2] < 0.01
+        seen += checks._bias(e + 1.0, "f alpha")[2] < 0.01
+    assert flags <= 3 and seen >= 30, (flags, seen)
