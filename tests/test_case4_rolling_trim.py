@@ -8,9 +8,12 @@ against an independent quaternion integration in test_rolling_trim_kinematics),
 plus Gaussian noise of 0.3 deg. With the 0.5 deg of the brief the constant-roll
 misfit (~1.5 deg) is only ~3 times the noise; 0.3 deg makes "several times" clear.
 
-Starting values: the model's own start (linear theory) is not good enough at these
-angles with a changing roll rate (it lands in wrong minima, sd ~15 deg), so both fits
-start from guesses 10-15% off the truth (`offset_guess`, alternating signs). For the
+Starting values: linear theory alone is not good enough at these angles (a fit from
+it lands in a wrong minimum, sd ~15 deg, K < 0); the model's start refines it by
+continuation along the path (`freeflight._start.continued`), and
+`test_the_models_own_start_reaches_the_noise` checks that it reaches the noise. The
+other fits start from guesses 10-15% off the truth (`offset_guess`, alternating
+signs), as an analyst's would. For the
 constant-roll fit the roll-rate guess is offset from the path-mean rate p0 + p1 L / 2,
 the best constant rate, as an analyst would read it off the data.
 """
@@ -108,3 +111,29 @@ def test_trim_angle_in_the_coefficient_table(which, request):
     assert table["trim"].value == pytest.approx(result.parameters["trim"].value)
     assert table["trim"].stderr == pytest.approx(result.parameters["trim"].stderr)
     assert abs(table["trim"].value - TRUTH["trim"]) <= 3.0
+
+
+@pytest.mark.parametrize("p1, noise", [(0.0, 0.0), (P1, NOISE)])
+def test_the_models_own_start_reaches_the_noise(p1, noise):
+    """No guesses: exact case-4 data with a constant roll rate (which fitted to sd 15
+    deg with K < 0 and said "converged" from linear theory) and noisy data with the
+    falling roll rate freed, from the model's own start, reach the noise level and
+    the truth."""
+    truth = {**TRUTH, "p1": p1}
+    exact = synthesize("rolling-trim", truth, stations=rt.CASE4_STATIONS, length=rt.CASE4_LENGTH,
+                       constants={"Ix_Iy": rt.CASE4["Ix_Iy"]})[0]
+    rng = np.random.default_rng(1)
+    flight = exact.with_columns(**{c: exact.columns[c] + rng.normal(0.0, noise, exact.n_stations)
+                                   for c in ("theta", "psi")})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        result = ff.fit("rolling-trim", flight, free=("p1",) if p1 else ())
+    assert result.converged, result.message
+    if noise == 0.0:
+        assert result.sd < 1e-5, result.sd
+        for name in ("p0", "K", "K3", "D", "trim"):
+            assert result.values[name] == pytest.approx(truth[name], rel=1e-4, abs=1e-7)
+    else:
+        assert result.sd < 1.2 * noise, result.sd
+        for name in ("p0", "K", "K3", "D", "trim", "p1"):
+            assert abs(result.values[name] - truth[name]) < 4 * result.parameters[name].stderr, name

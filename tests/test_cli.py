@@ -342,6 +342,15 @@ def test_diagnose_json_structure(gemini, capsys):
                     "holdout_gain", "cause", "accepted", "converged"}
     assert data["findings"] and all(finding_keys <= set(f) for f in data["findings"])
     assert data["final"]["sd"] < data["base"]["sd"]
+    assert isinstance(data["remaining"], list) and all({"rivals", "moved"} <= set(f) for f in data["findings"])
+
+
+def test_diagnose_takes_the_base_fits_iteration_budget(gemini, capsys):
+    """docs/cli.md: diagnose takes fit's options (but --solver); a budget of 3 stops
+    the base fit short, said in the summary and by exit status 1."""
+    status, out, err = run(["diagnose", gemini, "--model", "pitch-cubic", "--max-iterations", "3", "--quiet"], capsys)
+    assert status == 1, err
+    assert "base fit: sd" in out and "(max-iterations)" in out
 
 
 # -- simulate and models (the catalog's synthesizer) -----------------------------------------------

@@ -20,6 +20,7 @@ import pytest  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
+import freeflight as ff  # noqa: E402
 from freeflight.models import rolling_trim as rt  # noqa: E402
 
 MODEL = rt.MODEL
@@ -201,14 +202,18 @@ def test_start_is_a_rough_case4_start():
     model = model_trajectory(rt.CASE4)
     theta = model["theta"].copy()
     theta[7] = np.nan  # a missing station
-    flight = _Flight("r1", STATIONS, {"theta": theta, "psi": model["psi"],
-                                      "Ix_Iy": np.full(STATIONS.size, rt.CASE4["Ix_Iy"])})
-    start = MODEL.start(MODEL, [flight], {})
-    names = set(MODEL.coefficients) | {f"{ic}[r1]" for ic in MODEL.initial_conditions}
+    flight = ff.Flight("r1", STATIONS, {"theta": theta, "psi": model["psi"],
+                                        "Ix_Iy": np.full(STATIONS.size, rt.CASE4["Ix_Iy"])})
+    refined, start = MODEL.start(MODEL, ff.Flights([flight]), {"p1": 0.0})  # continuation, then linear theory
+    names = (set(MODEL.coefficients) - {"p1"}) | {f"{ic}[r1]" for ic in MODEL.initial_conditions}
     assert set(start) == names and all(np.isfinite(v) for v in start.values())
     assert start["p0"] == pytest.approx(rt.CASE4["p0"], rel=0.3)
     assert start["K"] == pytest.approx(rt.CASE4["K"], rel=0.5)
     assert start["trim"] == pytest.approx(rt.CASE4["trim"], abs=10.0)
     assert start["theta0[r1]"] == pytest.approx(rt.CASE4["theta0"], abs=10.0)
-    fixed = MODEL.start(MODEL, [flight], {"p0": 0.3, "p1": 0.0})
-    assert "p0" not in fixed and "p1" not in fixed
+    # The continuation lands on the truth of these exact data (one missing station).
+    assert set(refined) == names
+    for name in ("p0", "K", "K3", "D", "trim"):
+        assert refined[name] == pytest.approx(rt.CASE4[name], rel=1e-3, abs=1e-5)
+    fixed = MODEL.start(MODEL, ff.Flights([flight]), {"p0": 0.3, "p1": 0.0})
+    assert all("p0" not in s and "p1" not in s for s in (fixed if isinstance(fixed, list) else [fixed]))

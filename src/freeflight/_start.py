@@ -10,7 +10,10 @@ paper's Appendix). Each model's own heuristic lives in its model file
 - `extrapolate_to_origin`: the value at x = 0 of the line through the first points;
 - `oscillation_estimate`: a damped sinusoid fitted by search, common to all flights
   and per flight (`damped_sinusoids`: per flight, many at once);
-- `matrix_pencil`, `mode_amplitudes`: exponents and amplitudes of a sum of exponentials.
+- `matrix_pencil`, `mode_amplitudes`: exponents and amplitudes of a sum of exponentials;
+- `continued`: a start refined by fits to growing leading parts of the path
+  (continuation in x), for motions where a start good for the first cycles leads a
+  fit of the whole path into a wrong minimum.
 
 They take rows of flights where that is natural, so that vectorised batch starts
 (`Model.batch_start`) use them too.
@@ -308,3 +311,46 @@ def mode_amplitudes(x, signal, exponents):
     check_finite(basis, signal)
     amplitudes, *_ = np.linalg.lstsq(basis, signal, rcond=None)
     return amplitudes
+
+
+def continued(model, flights, fixed, start: dict, stages) -> dict:
+    """`start` refined by continuation along the path: for each stage ``(fraction,
+    extra_fixed)``, a fit to the stations within the first `fraction` of every
+    flight's path (the others masked, so every stage shares one shape), with the
+    values of `extra_fixed` held besides `fixed`, from the previous stage's solution.
+
+    A fit to the first cycles of an oscillation has no wrong minima a cycle away;
+    each longer stage starts close enough to its own. Returns the last stage's
+    values (per-flight names as the fit gives them), or `start` where a stage fails.
+    Inner fits skip the integration check and say nothing (the outer fit does both).
+    """
+    import warnings
+
+    from ._data import Flights
+    from ._errors import FreeflightError
+    from ._fit import fit
+
+    values = dict(start)
+    if not all(hasattr(flight, "with_columns") for flight in flights):  # not flights of this package
+        return start
+    for fraction, extra in stages:
+        held = {**fixed, **extra}
+        parts = []
+        for flight in flights:
+            cutoff = flight.x[0] + fraction * (flight.x[-1] - flight.x[0])
+            beyond = flight.x > cutoff
+            parts.append(flight.with_columns(**{c: np.where(beyond, np.nan, flight.columns[c])
+                                                for c in model.channel_names if c in flight.columns}))
+        guess = {k: v for k, v in values.items() if k.split("[")[0] not in held}
+        freed = tuple(k for k in model.held if k not in held)  # what the outer fit frees of the held ones
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                result = fit(model, Flights(parts), fix=held, free=freed, guess=guess, restart=False,
+                             check_integration=False)
+        except (FreeflightError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+            return start
+        if not result.converged:
+            return start
+        values = {**values, **{k: v for k, v in result.values.items() if k in result.free}}
+    return values

@@ -472,8 +472,11 @@ def command_diagnose(args) -> int:
     flights, model = _load_inputs(args)
     options = _fit_options(args)
     _validate(model, flights, options)
+    from ._fit import check_options
+
+    check_options("auto", args.max_iterations)
     _announce(args, f"diagnosing {model.name} on {len(flights)} flight(s) from {args.data}")
-    diagnosis = _diagnose(args, model, flights, options)
+    diagnosis = _diagnose(args, model, flights, {**options, "max_iterations": args.max_iterations})
     _write_outputs(args, diagnosis, diagnosis.summary(), _coefficient_table(args, diagnosis.final))
     return _diagnosis_status(diagnosis)
 
@@ -672,6 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it")
     _add_fit_arguments(diagnose)
+    diagnose.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
+                          help="budget of differential corrections of the base fit (default 100)")
     diagnose.set_defaults(run=command_diagnose)
 
     batch = commands.add_parser("batch", help="fit every flight of a file alone (fit_batch), many at once")

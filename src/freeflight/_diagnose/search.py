@@ -129,13 +129,15 @@ def diagnose(
     integrator=None,
     noise=None,
     interpolation: Mapping[str, str] | None = None,
+    max_iterations: int | None = None,
 ) -> Diagnosis:
     """Fit `model`, check its residuals, and extend it where the data demand it.
 
     **Arguments:**
 
     - `model`, `flights`, `fix`, `per_flight`, `free`, `guess`, `integrator`,
-      `noise`, `interpolation`: as for `freeflight.fit`; they define the base fit.
+      `noise`, `interpolation`, `max_iterations`: as for `freeflight.fit`; they
+      define the base fit (`max_iterations`: its budget; the refits keep the policy's).
       Every refit weighs the residuals by the base fit's noise (per-channel sigmas
       estimated once, by the base fit), so their sums of squares compare.
     - `extensions`: names or `Extension` objects to try (default: every registered
@@ -162,7 +164,8 @@ def diagnose(
     chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions))
     # The base fit is `fit`'s own: the same start, solvers and policy.
     base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
-               integrator=integrator, noise=noise, interpolation=interpolation)
+               integrator=integrator, noise=noise, interpolation=interpolation,
+               **({} if max_iterations is None else {"max_iterations": max_iterations}))
     problem = base.problem
     spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free), problem.noise.fixed(problem.noise.sigma),
                 problem.interpolation)

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._model import Example, Model, scaled_coefficients
-from .._start import check_finite
+from .._start import check_finite, continued
 
 _DEG = 180.0 / np.pi
 
@@ -121,7 +121,14 @@ def rolling_trim_start(model, flights, fixed):
         })
     start["trim"] = float(_DEG * np.arcsin(np.clip(np.mean(trims), 0.0, 0.99)))
     start.update(initial)
-    return {k: v for k, v in start.items() if k not in fixed}
+    linear = {k: v for k, v in start.items() if k not in fixed}
+    # Linear theory reads p0, K and the trim well, but at case 4's angles (trim 28 deg,
+    # resultant angle to ~48 deg) a fit of the whole path from it converges to a wrong
+    # minimum (sd 15 deg, K < 0). Continuation along the path from it does not:
+    # the first 40% with K3 and p1 held at 0, then 70% with everything the fit frees
+    # (measured on case 4, p1 = 0 and -0.001, noise 0 and 0.3 deg: the noise level).
+    refined = continued(model, flights, fixed, linear, ((0.4, {"K3": 0.0, "p1": fixed.get("p1", 0.0)}), (0.7, {})))
+    return [refined, linear] if refined is not linear else linear
 
 
 MODEL = Model(
