@@ -47,10 +47,10 @@ def clean_dense():
             for n, (a, d) in GEMINI_FLIGHTS.items()}
 
 
-def _diagnose(flights):
+def _diagnose(flights, model="pitch-cubic"):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
-        return ff.diagnose("pitch-cubic", flights)
+        return ff.diagnose(model, flights)
 
 
 def test_colored_noise_gives_no_findings_and_says_it_is_colored(clean_dense):
@@ -124,3 +124,70 @@ def test_checks_of_colored_noise_are_generalised_least_squares():
         flags += checks._bias(e, "f alpha")[2] < 0.01
         seen += checks._bias(e + 1.0, "f alpha")[2] < 0.01
     assert flags <= 3 and seen >= 30, (flags, seen)
+
+
+# -- the term library: causes outside the registry found as terms ---------------------------------
+
+
+def _softening_tricyclic(seed, cubic=5e-6):
+    """Eq. 9 with a softening cubic static moment, A2 -> A2 - cubic (alpha^2 + beta^2)
+    (SciPy, written here from the equation), 120 stations over 400 ft, 0.1 deg."""
+    from problems import TRICYCLIC, TRICYCLIC_IX_IY
+
+    p, a1, a2, a3, a4 = (TRICYCLIC[k] for k in ("p", "A1", "A2", "A3", "A4"))
+    k = TRICYCLIC_IX_IY
+
+    def rhs(x, y):
+        a, da, b, db = y
+        s, c = np.sin(p * x), np.cos(p * x)
+        static = a2 - cubic * (a * a + b * b)
+        return [da, -(a1 * da + static * a - a3 * s + a4 * c) - k * p * db,
+                db, -(a1 * db + static * b + a3 * c + a4 * s) + k * p * da]
+
+    x = np.linspace(0.0, 400.0, 120)
+    y = ref._integrate(rhs, [12.0, 0.1, -8.0, 0.2], x, 1e-12, 1e-12)
+    rng = np.random.default_rng(seed)
+    return ff.Flight("tri", x, {"alpha": y[:, 0] + rng.normal(0, 0.1, x.size),
+                                "beta": y[:, 2] + rng.normal(0, 0.1, x.size), "Ix_Iy": np.full(x.size, k)})
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_a_softening_cubic_in_a_tricyclic_flight_is_found_as_a_library_term(seed):
+    """The linear tricyclic model has no cubic term; the independent-noise registry
+    named a density change (5.7% along the path) with nothing left over. The score
+    test screens the term library and "a'' ~ a A^2" wins the round against the
+    density gradient (both named), with the truth's coefficient."""
+    diagnosis = _diagnose(_softening_tricyclic(seed), "tricyclic")
+    top = diagnosis.findings[0]
+    assert top.effect == "term" and top.label.startswith("a'' ~ a A^2"), diagnosis.summary()
+    value, stderr = top.parameters[next(iter(top.parameters))].values()
+    assert abs(value - 5e-6) < 4 * stderr, (value, stderr)
+    assert "weakens" in top.cause and "library term" in top.cause
+    tried = {f.label for f in diagnosis.candidates[0]}
+    assert "rho_gradient" in tried  # the registry's rival, judged in the same round
+
+
+def test_a_user_term_joins_the_library():
+    """A term a user adds (a moment growing like x^2 on alpha) is screened and found
+    where it was hidden; the built-in library alone gives no such term."""
+    import reference_equations as reference
+
+    def rhs(x, y):
+        a, da = y
+        c = GEMINI
+        return [da, -(c["C1"] + c["C2"] * a * a) * da - (c["C3"] + c["C4"] * a * a) * a + 4e-7 * x * x]
+
+    flights = []
+    rng = np.random.default_rng(3)
+    for name, (a0, da0) in GEMINI_FLIGHTS.items():
+        y = reference._integrate(rhs, [a0, da0], STATIONS, 1e-12, 1e-12)
+        flights.append(ff.Flight(name, STATIONS, {"alpha": y[:, 0] + rng.normal(0.0, 0.2, STATIONS.size)}))
+    term = ff.Term("alpha'' ~ x^2", {"dalpha": lambda x, s: x * x}, "a moment growing with the square of the distance")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        diagnosis = ff.diagnose("pitch-cubic", ff.Flights(flights), terms=[term])
+    labels = [f.label for f in diagnosis.findings]
+    assert "alpha'' ~ x^2" in labels, diagnosis.summary()
+    found = diagnosis.findings[labels.index("alpha'' ~ x^2")]
+    value, stderr = found.parameters[next(iter(found.parameters))].values()
+    assert abs(value - 4e-7) < 4 * stderr and "square of the distance" in found.cause

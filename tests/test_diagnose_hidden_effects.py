@@ -302,5 +302,7 @@ def test_real_pendulum_has_a_softening_static_moment():
     c4 = diagnosis.findings[0].parameters["C4"]["value"]
     assert 3 * SIN_SERIES_C4 < c4 < SIN_SERIES_C4 / 3, (c4, SIN_SERIES_C4)
     assert diagnosis.findings[0].sd_after < 0.5 * diagnosis.base.sd
-    # Real residuals are not white: the diagnosis says what its final fit leaves unexplained.
-    assert any("autocorrelated" in text or "structure remains" in text for text in diagnosis.remaining)
+    # What follows the static moment is the record's offset from the equilibrium (a
+    # channel bias, a constant moment from the term library, rivals named), or what
+    # the final fit leaves unexplained is said.
+    assert diagnosis.remaining or all(f.effect in ("channel-bias", "term") for f in diagnosis.findings[1:])

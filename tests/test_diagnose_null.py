@@ -40,13 +40,13 @@ def test_at_most_five_percent_false_findings(null_diagnoses):
     for d in null_diagnoses:
         assert d.base.converged
         assert d.final is d.base if not d.findings else True
-        assert len(d.candidates[0]) == 8
+        assert len([f for f in d.candidates[0] if f.effect != "term"]) == 8  # and library terms where flagged
 
 
 def test_candidate_p_values_are_calibrated(null_diagnoses):
     """Under the null the F-test p-values are uniform: about 5% below 0.05 (320
     candidates, correlated within a seed; the range allows for that)."""
-    p_values = np.array([f.p_value for d in null_diagnoses for f in d.candidates[0]])
+    p_values = np.array([f.p_value for d in null_diagnoses for f in d.candidates[0] if f.effect != "term"])
     assert np.all((p_values >= 0) & (p_values <= 1))
     assert 0.01 <= np.mean(p_values < 0.05) <= 0.10
 

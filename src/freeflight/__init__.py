@@ -50,5 +50,6 @@ from ._tsit5 import UnrolledTsit5 as UnrolledTsit5  # noqa: E402
 from ._report import write_report as write_report  # noqa: E402
 from ._diagnose import Check as Check, Diagnosis as Diagnosis, Extension as Extension, Finding as Finding, diagnose as diagnose  # noqa: E402,E501
 from . import extensions as extensions  # noqa: E402
+from ._diagnose.terms import Term as Term  # noqa: E402
 
 __version__ = "0.1.0"

@@ -84,8 +84,9 @@ class Finding:
     - `rivals`: the other candidates of its round whose BIC came within
       `RIVAL_MARGIN` of its own: the data do not tell them apart (set for the
       adopted finding);
-    - `moved`: ``{name: shift in standard errors}`` of the unknowns shared with the
-      fit before it that moved by more than one standard error when it was adopted.
+    - `moved`: for a per-flight extension (its target a flight), ``{name: shift in
+      standard errors}`` of the shared unknowns of the fit before it that moved by
+      more than one standard error when it was adopted.
     """
 
     effect: str

@@ -59,7 +59,10 @@ from .batch import Job, Refit, padded_size, refit_many
 from .checks import adequacy, residual_checks
 from .findings import RIVAL_MARGIN, Diagnosis, Finding
 from .stats import f_sf
+from .terms import TermLibrary, screen
 from .variants import extended
+
+library = TermLibrary()
 
 #: Folds of the held-out validation, and the fewest measured stations per flight and
 #: channel for it to be computed.
@@ -130,6 +133,7 @@ def diagnose(
     noise=None,
     interpolation: Mapping[str, str] | None = None,
     max_iterations: int | None = None,
+    terms: Sequence | None = (),
 ) -> Diagnosis:
     """Fit `model`, check its residuals, and extend it where the data demand it.
 
@@ -141,10 +145,15 @@ def diagnose(
       Every refit weighs the residuals by the base fit's noise (per-channel sigmas
       estimated once, by the base fit), so their sums of squares compare.
     - `extensions`: names or `Extension` objects to try (default: every registered
-      extension that applies; see `freeflight.extensions.names()`).
+      extension that applies, see `freeflight.extensions.names()`, and the term
+      library; name ``"term"`` among them to keep the library with a chosen list).
     - `alpha`: family-wise significance level of each round (Bonferroni over its
       candidates) and of the residual checks.
     - `max_rounds`: most extensions adopted one after another.
+    - `terms`: `freeflight.Term` objects added to the built-in term library
+      (`freeflight._diagnose.terms`), which is screened by the score test in every
+      round whose current fit's residual checks flag structure; its best terms then
+      compete with the registered candidates. None: no library.
     - `progress`: optional ``progress(done, total, label)``, called on the host after
       the base fit (round 0, total 1) and after the refits of each round.
 
@@ -161,7 +170,10 @@ def diagnose(
         raise ValueError(f"diagnose: alpha = {alpha} must lie between 0 and 1")
     model = models.get(model)
     flights = as_flights(flights)
-    chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions))
+    chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions)
+                   if e != library.name)
+    # The term library runs with the default extensions, or when "term" is named.
+    library_on = terms is not None and (extensions is None or library.name in extensions)
     # The base fit is `fit`'s own: the same start, solvers and policy.
     base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
                integrator=integrator, noise=noise, interpolation=interpolation,
@@ -190,8 +202,17 @@ def diagnose(
     for round_index in range(1, max_rounds + 1):
         if not current.ok:
             break
+        # Where the current fit's checks flag structure, or its residuals are colored
+        # (smooth model error looks like colored noise to the checks), the term
+        # library's best terms (score test) compete with the registered candidates.
+        flagged = checks if round_index == 1 else residual_checks(current.result, alpha)
+        structured = any(c.flagged for c in flagged) or any(o > 0 for o, _ in current.result.residual_model.values())
+        proposals, screened = [], 0
+        if library_on and structured:
+            found, screened = screen(current_spec, current.result, flights, integrator, terms)
+            proposals = [(library, c) for _, c in found]
         tried = _round(usable, current_spec, current, flights, integrator, folds, alpha, progress, round_index,
-                       notes, width, checks)
+                       notes, width, checks, extra=proposals, screened=screened if proposals else 0)
         if not tried:
             break
         rounds.append(tuple(finding for finding, _, _ in tried))
@@ -218,11 +239,14 @@ def _applies(extension, problem) -> bool:
         return False
 
 
-def _round(usable, spec, current, flights, integrator, folds, alpha, progress, round_index, notes, width, checks):
-    """Try every candidate of every extension from `current`; returns
-    ``[(finding, spec, refit)]``, accepted ones first (best first)."""
+def _round(usable, spec, current, flights, integrator, folds, alpha, progress, round_index, notes, width, checks,
+           extra=(), screened=0):
+    """Try every candidate of every extension from `current` (and the `extra`
+    ``(extension, candidate)`` pairs, the term library's, chosen among `screened`
+    terms: they count in the Bonferroni correction); returns ``[(finding, spec,
+    refit)]``, accepted ones first (best first)."""
     before = current.result
-    proposals = []  # (extension, candidate)
+    proposals = list(extra)  # (extension, candidate)
     for extension in usable:
         try:
             for candidate in extension.candidates(before) or ():
@@ -256,13 +280,18 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     refits = refit_many(jobs, progress=advance)
     for _ in range(total - len(jobs)):
         advance("not set up")
-    m = total
+    # Bonferroni: the registered candidates among themselves, as without the library;
+    # the library's refits over every term screened (so a round's family-wise level
+    # is at most alpha for each of the two).
+    from_library = sum(1 for extension, *_ in prepared if extension is library)
+    m_registered, m_library = max(total - from_library, 1), from_library + screened
     results = []
     for extension, candidate, new_spec, index, null in prepared:
         refit = refits[index] if index is not None else Refit(None, error=null)
-        finding = _judge(extension, candidate, current, refit, m=m, alpha=alpha, folds=folds,
-                         null=null if index is not None else {})
+        finding = _judge(extension, candidate, current, refit, m=m_library if extension is library else m_registered,
+                         alpha=alpha, folds=folds, null=null if index is not None else {})
         results.append((finding, new_spec, refit))
+    results = _registered_first(results)
     eligible = [item for item in results if item[0].accepted]
     if eligible:
         best = min(eligible, key=lambda item: (item[0].delta_bic, item[0].p_value))
@@ -277,6 +306,30 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     return results
 
 
+#: Fits whose sums of squares agree to this (relative) are the same fit (the data
+#: cannot tell them apart: n x 1e-4 in BIC).
+SAME_FIT = 1e-4
+
+
+def _registered_first(results):
+    """`results` with every library term that reaches the same fit as a registered
+    candidate of the round (``alpha'' ~ alpha^3`` is pitch-cubic's C4) set aside:
+    the registered one carries the physical sentence."""
+    registered = [f.after.ssr for f, _, _ in results if f.effect != library.name and f.after is not None]
+    out = []
+    for f, spec, refit in results:
+        if f.effect == library.name and f.after is not None and any(
+                abs(f.after.ssr - other) <= SAME_FIT * max(other, 1e-300) for other in registered):
+            f = dataclasses.replace(f, accepted=False, notes=f.notes + (
+                "the same fit as a registered candidate of this round, reported under its name",))
+        out.append((f, spec, refit))
+    return out
+
+
+def _same_as_registered(finding) -> bool:
+    return any(n.startswith("the same fit as a registered candidate") for n in finding.notes)
+
+
 def _attributed(finding, tried, checks) -> Finding:
     """The adopted `finding` with what a reviewer asks next: its rivals (candidates
     of the round whose BIC came within `RIVAL_MARGIN`: the data do not decide
@@ -284,10 +337,12 @@ def _attributed(finding, tried, checks) -> Finding:
     whether it moves a flight that the base fit's checks cleared while they flagged
     another."""
     rivals = tuple(f.label for f in tried if f is not finding and f.after is not None and f.converged
-                   and math.isfinite(f.delta_bic) and f.delta_bic - finding.delta_bic < RIVAL_MARGIN)
+                   and not _same_as_registered(f) and math.isfinite(f.delta_bic)
+                   and f.delta_bic - finding.delta_bic < RIVAL_MARGIN)
     before, after = finding.before, finding.after
     moved = {}
-    for name in before.free:
+    flights = set(before.flights.names)
+    for name in before.free if finding.target in flights else ():  # a per-flight extension
         old = before.parameters[name]
         if old.flight is None and name in after.parameters and old.stderr:
             shift = (after.parameters[name].value - old.value) / old.stderr
@@ -300,7 +355,6 @@ def _attributed(finding, tried, checks) -> Finding:
     if moved:
         cause += "; it moves the shared " + ", ".join(f"{n} by {v:+.1f} standard errors" for n, v in moved.items())
     flagged = {c.flight for c in checks if c.flagged}
-    flights = set(before.flights.names)
     if finding.target in flights and flagged and finding.target not in flagged:
         notes.append(f"it changes {finding.target}, which the base fit's residual checks cleared; they flagged "
                      f"{', '.join(sorted(flagged))}")
