@@ -14,7 +14,10 @@ freeflight. The measures of the discovery issue:
 - causes outside the registry (run584's stations recorded 3 ft short from x = 100
   ft on; a bias of run584 drifting to 2 deg) get no confident registry cause:
   either no finding and the structure described where it is, or findings that say
-  they explain the data in part only.
+  they explain the data in part only;
+- a softening cubic static moment in a linear tricyclic flight is found by the term
+  library as ``a'' ~ a A^2`` with the truth's coefficient, and a user's term where
+  it was hidden.
 """
 
 from __future__ import annotations
