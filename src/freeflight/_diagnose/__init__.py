@@ -6,7 +6,8 @@
 - `batch`: candidates refitted together in vmapped batches;
 - `search`: `diagnose`, the acceptance rule and the rounds;
 - `findings`: the `Finding` and `Diagnosis` records;
-- `stats`: F, t, chi-square and normal tails (from `scipy.special`).
+- `stats`: F, t, chi-square and normal tails (from `scipy.special`);
+- `terms`: the library of candidate terms (`Term`) screened by the score test.
 """
 
 from .checks import residual_checks as residual_checks
