@@ -16,8 +16,9 @@ freeflight. The measures of the discovery issue:
   either no finding and the structure described where it is, or findings that say
   they explain the data in part only;
 - a softening cubic static moment in a linear tricyclic flight is found by the term
-  library as ``a'' ~ a A^2`` with the truth's coefficient, and a user's term where
-  it was hidden.
+  library as ``a'' ~ a A^2`` with the truth's coefficient, a user's term where it
+  was hidden, and a sin(2 alpha) static moment as that term or as C4 with the term
+  named as its rival.
 """
 
 from __future__ import annotations
@@ -194,3 +195,28 @@ def test_a_user_term_joins_the_library():
     found = diagnosis.findings[labels.index("alpha'' ~ x^2")]
     value, stderr = found.parameters[next(iter(found.parameters))].values()
     assert abs(value - 4e-7) < 4 * stderr and "square of the distance" in found.cause
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_periodic_static_moment_is_named_as_such_or_as_its_cubic_with_the_rival(seed):
+    """A static moment C3 sin(2 alpha) / 2 (in deg, the linear model's slope at 0;
+    SciPy data), fitted with C2 = C4 = 0: found as the library's sin(2 alpha) term, or
+    as the registry's cubic C4 with the sin term named as its rival (measured: the
+    term in 2 of 3 seeds, C4 with the rival in 1); nothing left unexplained."""
+    import reference_equations as reference
+
+    def rhs(x, y):
+        a, da = y
+        return [da, -GEMINI["C1"] * da - GEMINI["C3"] * np.degrees(np.sin(2 * np.radians(a))) / 2]
+
+    rng = np.random.default_rng(seed)
+    flights = ff.Flights([ff.Flight(n, STATIONS, {"alpha": reference._integrate(rhs, [a0, da0], STATIONS, 1e-12, 1e-12)
+                                                  [:, 0] + rng.normal(0.0, NOISE, STATIONS.size)})
+                          for n, (a0, da0) in GEMINI_FLIGHTS.items()])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        diagnosis = ff.diagnose("pitch-cubic", flights, fix={"C2": 0.0, "C4": 0.0})
+    top = diagnosis.findings[0]
+    term = "alpha'' ~ sin(2 alpha)"
+    assert top.label == term or (top.label == "C4" and term in top.rivals), diagnosis.summary()
+    assert not diagnosis.remaining, diagnosis.remaining
