@@ -206,6 +206,14 @@ def series_correlation(e, max_order: int = 3) -> np.ndarray:
     return _autocovariance_of(eta, np.array([order]), n)[:, 0]
 
 
+def variance_inflation(correlation) -> float:
+    """``1 + 2 sum_k rho_k`` (at least 1): how many times the variance of a mean of
+    many stations exceeds its independent-noise value, for noise of this
+    autocorrelation at lags 0..L (AR(1) of lag-1 correlation 0.9: 19). n stations
+    are worth n / inflation independent ones."""
+    return max(1.0 + 2.0 * float(np.sum(np.asarray(correlation, dtype=float)[1:])), 1.0)
+
+
 def whiten(values, correlation) -> np.ndarray:
     """``L^-1 values`` for `values` ``(n,)`` or ``(n, k)`` consecutive stations of
     one channel whose residual autocorrelation at lags 0..L is `correlation` (a

@@ -49,7 +49,7 @@ import math
 import numpy as np
 
 from .._errors import FreeflightError
-from .._statistics import series_correlation, whiten
+from .._statistics import series_correlation, variance_inflation, whiten
 from .findings import Check
 from .stats import chi2_sf, f_sf, normal_sf, t_sf, t_two_sided
 
@@ -205,8 +205,7 @@ def _effective_dof(n, k, correlation) -> float:
     less the `k` columns; ``n - k`` for white noise. The estimated correlation is
     uncertain, and the t-test of the whitened regression with ``n - k`` flagged 8 of
     40 AR(1) 0.9 null data sets at 120 stations."""
-    inflation = max(1.0 + 2.0 * float(np.sum(np.asarray(correlation)[1:])), 1.0)
-    return max(n / inflation - k, 1.0)
+    return max(n / variance_inflation(correlation) - k, 1.0)
 
 
 def _regression_t(columns, r, index):
@@ -319,15 +318,16 @@ def _roll_frequency(result, flight, x, r, where):
             f"{': a trim or roll effect not modelled' if p < 0.05 else ''}")
 
 
-def adequacy(result, alpha: float = 0.01) -> tuple[str, ...]:
+def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
     """What the final fit of a diagnosis leaves unexplained, in data terms (empty
     when nothing): the residual checks of `result` that flag (which flight and
     channel, what signature, and where along the path its residuals are largest),
     an autocorrelation the residual model had to allow for (colored noise or smooth
     model error: the data do not tell which), and, with known sigmas, residuals
-    larger than the stated noise (chi-square test)."""
+    larger than the stated noise (chi-square test). `checks`: the residual checks of
+    `result` at `alpha`, where already made."""
     out = []
-    for check in residual_checks(result, alpha):
+    for check in residual_checks(result, alpha) if checks is None else checks:
         if check.flagged:
             out.append(f"structure remains that no candidate explains: {check.text.replace(' (flagged)', '')}; "
                        f"{_where_along(result, check.flight, check.channel)}")

@@ -53,6 +53,7 @@ from .._data import as_flights
 from .._errors import FreeflightError, ParameterError
 from .._parameters import split_name
 from .._problem import Problem
+from .._statistics import variance_inflation
 from . import extensions as registry
 from .._fit import fit
 from .batch import Job, Refit, padded_size, refit_many
@@ -198,6 +199,7 @@ def diagnose(
                      "from an unconverged fit; improve the starting values")
 
     current_spec, current = spec, base_refit
+    current_checks = checks  # the residual checks of `current` (None: not made yet)
     rounds, findings = [], []
     for round_index in range(1, max_rounds + 1):
         if not current.ok:
@@ -205,8 +207,9 @@ def diagnose(
         # Where the current fit's checks flag structure, or its residuals are colored
         # (smooth model error looks like colored noise to the checks), the term
         # library's best terms (score test) compete with the registered candidates.
-        flagged = checks if round_index == 1 else residual_checks(current.result, alpha)
-        structured = any(c.flagged for c in flagged) or any(o > 0 for o, _ in current.result.residual_model.values())
+        if current_checks is None:
+            current_checks = residual_checks(current.result, alpha)
+        structured = any(c.flagged for c in current_checks) or any(o > 0 for o, _ in current.result.residual_model.values())
         proposals, screened = [], 0
         if library_on and structured:
             found, screened = screen(current_spec, current.result, flights, integrator, terms)
@@ -220,8 +223,9 @@ def diagnose(
         if not accepted:
             break
         finding, current_spec, current = accepted[0]
+        current_checks = None
         findings.append(finding)
-    remaining = adequacy(current.result, alpha) if current.ok else ()
+    remaining = adequacy(current.result, alpha, current_checks) if current.ok else ()
     return Diagnosis(base=base, final=current.result, findings=tuple(findings), candidates=tuple(rounds),
                      checks=checks, rule=rule_text(alpha), alpha=alpha, notes=tuple(dict.fromkeys(notes)),
                      remaining=remaining)
@@ -611,9 +615,8 @@ def effective_observations(result) -> float:
     data are worth. The Wald test's degrees of freedom never exceed it minus the
     unknowns: Satterthwaite's, from the spread of the residual model's estimates
     alone, were measured to give 5% false findings on AR(1) 0.9 null data."""
-    inflation = max([1.0] + [1.0 + 2.0 * float(np.sum(np.asarray(values, dtype=float)[1:]))
-                             for values in result.residual_correlation.values()])
-    return result.n_observations / max(inflation, 1.0)
+    inflation = max([1.0] + [variance_inflation(values) for values in result.residual_correlation.values()])
+    return result.n_observations / inflation
 
 
 def _f_statistic(ssr0, ssr1, k, dof) -> float:

@@ -194,9 +194,6 @@ class TermLibrary(Extension):
     name = "term"
     description = "a term of the library of powers, products, trends and drifts, screened by the score test"
 
-    def __init__(self, terms: Sequence[Term] = ()):
-        self.extra = tuple(terms)
-
     def candidates(self, result) -> list[Candidate]:  # proposed by `screen`, which sees the search's spec
         return []
 
@@ -265,7 +262,6 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
     # looks like colored noise), and the colored score would hide it. The decision is
     # the search's rule on the refit, whose own residuals then show whether the term
     # took the correlation away; its Bonferroni count includes every term screened.
-    correlation = [np.ones(1) for _ in spec.model.channel_names]
     proposals = []  # (statistic, p, term index, flight or None)
     flight_names = list(flights.names)
     versions = [None] + (list(range(shape[0])) if shape[0] > 1 else [])
@@ -275,7 +271,7 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
             g = g_all[:, k] if f is None else np.where(flight_of_row == f, g_all[:, k], 0.0)
             if not np.any(g):
                 continue
-            statistic = _score(g, residuals, j0, variance, correlation, shape)
+            statistic = _score(g, residuals, j0, variance)
             if statistic is None:
                 continue
             p = chi2_sf(statistic, 1.0)
@@ -291,19 +287,12 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
     return out, tested
 
 
-def _score(g, r, j0, variance, correlation, shape):
-    """The score statistic of column `g` against residuals `r` and Jacobian `j0`."""
+def _score(g, r, j0, variance):
+    """The score statistic of column `g` against residuals `r` and Jacobian `j0`
+    (independent noise of `variance`)."""
     coefficients, *_ = np.linalg.lstsq(j0, g, rcond=None)
     g_perp = g - j0 @ coefficients
-    spread = g_perp.reshape(shape)
-    weighted = np.empty_like(spread)
-    for c, rho in enumerate(correlation):
-        n = shape[1]
-        column = np.zeros(n)
-        column[: min(n, rho.size)] = rho[:n]
-        toeplitz = column[np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])]
-        weighted[:, :, c] = spread[:, :, c] @ toeplitz
-    denominator = variance * float(np.sum(weighted * spread))
+    denominator = variance * float(g_perp @ g_perp)
     if not denominator > 0:
         return None
     return float(g @ r) ** 2 / denominator
