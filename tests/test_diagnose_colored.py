@@ -112,8 +112,8 @@ def test_a_cause_outside_the_registry_gets_no_confident_registry_name(kind, seed
         where = [text for text in diagnosis.remaining if "run584 alpha" in text]
         assert where and "largest between x = 89.78 and 123.7" in where[0], diagnosis.remaining
         assert "no candidate explains" in where[0]
-    else:
-        assert diagnosis.remaining, diagnosis.summary()
+    else:  # measured: the residual correlation named at run584, with the drift it carries
+        assert any("in run584" in text and "drift by +" in text for text in diagnosis.remaining), diagnosis.remaining
 
 
 def test_checks_of_colored_noise_are_generalised_least_squares():

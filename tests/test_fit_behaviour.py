@@ -237,3 +237,41 @@ def test_an_optimistix_solver_instance_is_used_as_given():
     assert all(abs(tight.values[k] - default.values[k]) <= 0.01 * default.parameters[k].stderr for k in default.values)
     with pytest.raises(ff.ParameterError, match="unknown solver"):
         ff.fit(DECAY, flights, solver="newton")
+
+
+def _poor(result):
+    return [w for w in result.warnings if w.startswith("converged, but")]
+
+
+@pytest.mark.parametrize("case", ["specified", "exact data", "fixed wrong", "one flight off", "sigma too small"])
+def test_a_converged_fit_far_above_comparable_fits_is_warned(case):
+    """"converged" says the corrections stopped: a fit whose residuals are many times
+    what comparable fits reach (the data's own scatter, the other flights, the stated
+    sigmas) carries a warning that says so; a fit at the noise, or exact data fitted to
+    integration error, carries none. (On sparse stations, 24 over ~3 cycles, the
+    scatter about local cubics is several times the noise: wrong fixed values that
+    spoil every flight alike are then not caught; `diagnose` is the check there.)"""
+    noise, fix, overrides, kwargs, stations = GEMINI_NOISE_LEVEL, {}, {}, {}, 24
+    if case == "exact data":
+        noise = 0.0
+    elif case == "fixed wrong":  # dense stations: the data's own scatter resolves the motion
+        fix, stations = {"C2": 0.0, "C4": 0.0}, 120
+    elif case == "one flight off":
+        overrides = {"run585": {"C3": GEMINI["C3"] * 0.7}}  # its own fit breaks away
+    elif case == "sigma too small":
+        kwargs = {"noise": {"alpha": GEMINI_NOISE_LEVEL / 6}}
+    flights = gemini_flights(seed=2, noise=noise, overrides=overrides, stations=stations)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = ff.fit("pitch-cubic", flights, fix=fix, **kwargs)
+    assert result.converged
+    poor = _poor(result)
+    if case in ("specified", "exact data"):
+        assert not poor, poor
+    else:
+        assert len(poor) == 1, result.warnings
+        expected = {"fixed wrong": "times", "one flight off": "run585", "sigma too small": "stated sigmas"}[case]
+        assert expected in poor[0], poor[0]
+
+
+GEMINI_NOISE_LEVEL = 0.5

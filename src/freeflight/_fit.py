@@ -116,6 +116,7 @@ def fit(
         result = relax(result, options)
     if check_integration:
         result = _check_integration(result, options, adjust=integrator is None)
+    result = _check_scale(result)
     if on_iteration is not None:
         for record in result.log:
             on_iteration(record)
@@ -221,6 +222,60 @@ def _check_integration(result: FitResult, options: dict, *, adjust: bool) -> Fit
         result = _noted(result, f"{where}; refitted at rtol {finer.rtol:g}, atol {finer.atol:g}")
     _replay(kept)
     return result
+
+
+def _check_scale(result: FitResult) -> FitResult:
+    """`result`, with a warning where it converged to residuals more than
+    `policy.POOR_FIT` times what comparable fits reach (`poor_fit`): "converged"
+    says the corrections stopped, not that the model describes the data."""
+    why = poor_fit(result) if result.converged else None
+    if why is None:
+        return result
+    return _noted(result, f"converged, but {why}: the model, its fixed values or its start do not describe these "
+                          "data (`diagnose` looks for what is missing)")
+
+
+def poor_fit(result: FitResult) -> str | None:
+    """Why the residuals of `result` are more than `policy.POOR_FIT` times what
+    comparable fits reach, or None: (1) a channel's residual RMS against the data's
+    own scatter about local cubics (`freeflight._noise.scatter`, an upper bound of the
+    noise, so this never flags a fit at the noise); (2) a flight's residual RMS
+    against the median of the other flights' (three flights or more); (3) with known
+    sigmas, the residuals against them (reduced chi-square). Residuals below
+    `policy.EXACT_SHARE` of the channel's largest measured value are exact data's
+    integration error and never poor."""
+    problem, limit = result.problem, policy.POOR_FIT
+    mask = np.asarray(problem.data.mask) > 0
+    residuals = residuals_in_units(problem, result.residual_vector)
+    measured = np.abs(np.asarray(problem.data.measured))
+    x = np.asarray(problem.data.x)
+    names = list(result.flights.names)
+    rms = lambda r: float(np.sqrt(np.mean(r**2))) if r.size else 0.0  # noqa: E731
+    for k, channel in enumerate(result.model.channel_names):
+        exact = policy.EXACT_SHARE * float(np.max(measured[..., k][mask[..., k]], initial=0.0))
+        own = [rms(residuals[i, :, k][mask[i, :, k]]) for i in range(len(names))]
+        spread = [_noise.scatter(x[i][mask[i, :, k]], np.asarray(problem.data.measured)[i, :, k][mask[i, :, k]])
+                  for i in range(len(names))]
+        usable = [i for i, s in enumerate(spread) if np.isfinite(s)]
+        if usable:
+            level = rms(np.concatenate([residuals[i, :, k][mask[i, :, k]] for i in usable]))
+            bound = float(np.sqrt(np.mean([spread[i] ** 2 for i in usable])))
+            if level > max(limit * bound, exact):
+                worst = max(usable, key=lambda i: own[i] / max(spread[i], 1e-300))
+                most = f"; most in {names[worst]}" if len(usable) > 1 else ""
+                return (f"the {channel} residuals (RMS {level:.3g}) are {level / bound:.2g} times the data's own "
+                        f"scatter about local cubics ({bound:.3g}{most})")
+        if len(names) >= 3:
+            ratio = [value / max(float(np.median(own[:i] + own[i + 1:])), 1e-300) for i, value in enumerate(own)]
+            i = int(np.argmax(ratio))
+            if ratio[i] > limit and own[i] > exact:
+                return (f"the {channel} residuals of {names[i]} (RMS {own[i]:.3g}) are {ratio[i]:.2g} times the median "
+                        f"of the other flights' (or its measurements are that much noisier)")
+    if not problem.noise.estimated and result.chi_square is not None:
+        reduced = result.reduced_chi_square
+        if reduced > limit**2:
+            return f"the residuals are {np.sqrt(reduced):.2g} times the stated sigmas (reduced chi-square {reduced:.3g})"
+    return None
 
 
 def _quiet(problem: Problem, start, options: dict):

@@ -236,3 +236,26 @@ def settled(old: Mapping[str, float], new: Mapping[str, float]) -> bool:
     """Whether a relaxation has settled: no sigma changed by more than
     `policy.RELAX_TOLERANCE` of itself."""
     return all(abs(new[c] - old[c]) <= policy.RELAX_TOLERANCE * max(abs(old[c]), 1e-300) for c in new)
+
+
+def scatter(x, values, window: int = 7, degree: int = 3) -> float:
+    """A model-free estimate of the noise of one flight's channel: the root mean
+    square, over every run of `window` consecutive measured stations, of the
+    residuals of a least-squares polynomial of `degree` in x (each window's sum of
+    squares divided by its ``window - degree - 1`` degrees of freedom). The part of
+    the signal a cubic does not follow over seven stations adds to it, so it is an
+    upper bound of the noise (close to it where the stations resolve the motion,
+    several times it on sparse range data). NaN with fewer than `window` stations."""
+    x, values = np.asarray(x, dtype=float), np.asarray(values, dtype=float)
+    keep = np.isfinite(values) & np.isfinite(x)
+    x, values = x[keep], values[keep]
+    if values.size < window:
+        return math.nan
+    runs = np.lib.stride_tricks.sliding_window_view(np.arange(values.size), window)
+    t = x[runs] - x[runs].mean(axis=1, keepdims=True)
+    t = t / np.maximum(np.ptp(t, axis=1, keepdims=True), 1e-300)
+    basis = t[..., None] ** np.arange(degree + 1)  # (windows, window, degree + 1)
+    y = values[runs][..., None]
+    q, _ = np.linalg.qr(basis)
+    r = y - q @ (np.swapaxes(q, 1, 2) @ y)
+    return float(np.sqrt(np.mean(np.sum(r[..., 0] ** 2, axis=1) / (window - degree - 1))))

@@ -86,6 +86,15 @@ TIGHTER = 100.0
 TIGHTENINGS = 2
 FINEST_TOLERANCE = 1e-12
 
+#: A converged fit is still called poor (a warning says so, `freeflight._fit`) where
+#: its residuals are more than `POOR_FIT` times what comparable fits reach: the
+#: scatter of the data about local cubics (`freeflight._noise.scatter`, an upper
+#: bound of the noise), the other flights of the same fit, or the stated sigmas.
+#: Residuals below `EXACT_SHARE` of a channel's largest measured magnitude are exact
+#: data's integration error and never poor.
+POOR_FIT = 4.0
+EXACT_SHARE = 1e-4
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 

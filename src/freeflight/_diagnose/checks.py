@@ -335,7 +335,8 @@ def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
         if order > 0:
             out.append(f"the residuals of the final fit are autocorrelated along the stations in {channel} "
                        f"(AR({order}), lag-1 correlation {lag1:.2f}): colored noise or smooth model error that no "
-                       "candidate explains (the data do not tell which); the tests allowed for the correlation")
+                       f"candidate explains (the data do not tell which){_colored_where(result, channel)}; the tests "
+                       "allowed for the correlation")
     chi_square = getattr(result, "chi_square", None)
     if chi_square is not None and not result.problem.noise.estimated:
         dof = max(result.n_observations - result.n_free, 1)
@@ -344,6 +345,32 @@ def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
             out.append(f"the residuals are larger than the stated noise (reduced chi-square {chi_square / dof:.3g}, "
                        f"p = {_p(p)}): a cause no candidate explains, or sigmas stated too small")
     return tuple(out)
+
+
+def _colored_where(result, channel) -> str:
+    """Which flight carries the autocorrelation of `channel`'s residuals (its share
+    of the lag-1 products, its own lag-1 correlation, the trend its residuals carry
+    along the path and where they are largest) when one flight carries more than
+    half of it; empty otherwise (the correlation is spread over the flights)."""
+    parts = {}
+    for flight in result.flights.names:
+        values = np.asarray(result.residuals[flight][channel], dtype=float)
+        r = values[np.isfinite(values)]
+        if r.size > 2:
+            parts[flight] = (float(r[1:] @ r[:-1]), float(r @ r))
+    total = sum(max(lag, 0.0) for lag, _ in parts.values())
+    if len(parts) < 2 or not total > 0:
+        return ""
+    flight = max(parts, key=lambda f: parts[f][0])
+    lag, power = parts[flight]
+    if lag <= 0.5 * total:
+        return ""
+    values = np.asarray(result.residuals[flight][channel], dtype=float)
+    measured = np.isfinite(values)
+    x, r = np.asarray(result.flights[flight].x, dtype=float)[measured], values[measured]
+    slope = np.polyfit(x, r, 1)[0] if np.ptp(x) > 0 else 0.0
+    return (f"; {lag / total:.0%} of it in {flight} (lag-1 correlation {lag / power:.2f}), whose residuals drift by "
+            f"{slope * np.ptp(x):+.3g} over the path and {_where_along(result, flight, channel)}")
 
 
 def _where_along(result, flight, channel) -> str:
