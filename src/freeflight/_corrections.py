@@ -46,7 +46,8 @@ import numpy as np
 import optimistix as optx
 
 from . import _policy as policy
-from ._evaluate import Evaluation, Frame, Member, Objective
+from ._blocks import Blocks, column_norms, gain as block_gain
+from ._evaluate import Evaluation, Frame, Member, Objective, local_values
 
 #: Phases of a slot.
 RANK, SOLVE, IDLE = range(3)
@@ -68,6 +69,8 @@ class Corrections:
     - `max_steps`: optimistix steps per member (candidate evaluations not counted).
     - `record`: keep every accepted iterate's unknowns (``history_y``), for the
       iteration log; the losses are always kept.
+    - `blocks`: the block-arrow structure of a one-member joint fit
+      (`freeflight._blocks`): its linear solves and noise floor go by blocks.
     """
 
     evaluation: Evaluation
@@ -76,6 +79,7 @@ class Corrections:
     window: int = 1
     max_steps: int = policy.MAX_ITERATIONS
     record: bool = False
+    blocks: Blocks | None = None
 
     @property
     def history(self) -> int:
@@ -84,7 +88,7 @@ class Corrections:
 
     @functools.cached_property
     def optimistix(self) -> optx.AbstractLeastSquaresSolver:
-        return policy.solver(self.solver) if isinstance(self.solver, str) else self.solver
+        return policy.solver(self.solver, self.blocks) if isinstance(self.solver, str) else self.solver
 
 
 
@@ -133,6 +137,24 @@ class Outcome(eqx.Module):
     history_y: jax.Array
 
 
+def _jacobian_shape(corrections: Corrections, mask_shape, p: int) -> tuple:
+    """The shape of a member's Jacobian in the corrections: ``(m, p)``, or in flight
+    blocks ``(F, S C, K)`` for a joint fit solved by blocks."""
+    if corrections.evaluation.local:
+        f, s, c = mask_shape
+        return (f, s * c, len(corrections.evaluation.model.parameters))
+    return (int(np.prod(mask_shape)), p)
+
+
+def _column_scale(corrections: Corrections, jacobian):
+    """`policy.column_scale` of a dense Jacobian or one in flight blocks."""
+    if not corrections.evaluation.local:
+        return policy.column_scale(jacobian)
+    norms = column_norms(corrections.blocks, jacobian)
+    usable = jnp.isfinite(norms) & (norms > 0)
+    return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)
+
+
 def _where(condition, new, old):
     """`jnp.where` on every array of two pytrees of the same structure."""
     return jax.tree.map(lambda a, b: jnp.where(condition, a, b), new, old)
@@ -143,7 +165,7 @@ def _fresh(corrections: Corrections, member: Member):
     objective = Objective(corrections.evaluation)
     m, (p,), dtype = member.data.mask.size, member.candidates.shape[-1:], member.candidates.dtype
     f_struct = jax.ShapeDtypeStruct((m,), dtype)
-    aux_struct = (f_struct, jax.ShapeDtypeStruct((m, p), dtype))
+    aux_struct = (f_struct, jax.ShapeDtypeStruct(_jacobian_shape(corrections, member.data.mask.shape, p), dtype))
     frame = Frame(jnp.zeros(p, dtype), jnp.ones(p, dtype), member)
     state = corrections.optimistix.init(objective, jnp.zeros(p, dtype), frame, {}, f_struct, aux_struct, frozenset())
     return eqx.partition(state, eqx.is_array)
@@ -202,7 +224,7 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     start_failed = ranked & ~jnp.isfinite(best_loss)
     begin = ranked & ~start_failed
     start = jnp.where(better, candidate, slot.start)
-    scale = jnp.where(better, policy.column_scale(jacobian), slot.scale)
+    scale = jnp.where(better, _column_scale(corrections, jacobian), slot.scale)
 
     # solve: the input is a new iterate when the previous step moved; the history
     # takes each once.
@@ -216,7 +238,8 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     y_finite = jnp.all(jnp.isfinite(y_out))
     moved = jnp.any(y_out != y_in) & y_finite
     rejected = jnp.where(moved, 0, slot.rejected + 1)
-    gain, used = _floor_gain(residuals, jacobian)
+    gain, used = (_floor_gain(residuals, jacobian) if corrections.blocks is None
+                  else block_gain(corrections.blocks, residuals, jacobian))
     floored = finite & (gain <= policy.NOISE_FLOOR * jnp.min(member.data.tolerance[..., 0]) * 2 * loss)
     stalled = rejected >= policy.STALLED
     # At a stall the input is the last accepted point: how many standard errors away
@@ -241,7 +264,8 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
         steps=steps,
         count=count,
         residuals=residuals,
-        jacobian=jacobian / frame.scale,
+        jacobian=jacobian / (local_values(frame.scale, member, 1.0)[:, None, :] if corrections.evaluation.local
+                             else frame.scale),
         history_loss=history_loss,
         history_y=history_y,
     )
@@ -375,13 +399,14 @@ def _record_structure(corrections: Corrections, window: Member) -> Outcome:
     """The shapes of an `Outcome` row (with a leading axis of 1), as `_advance` makes it."""
     p = window.candidates.shape[-1]
     m = int(np.prod(window.data.mask.shape[1:]))
+    jacobian = _jacobian_shape(corrections, window.data.mask.shape[1:], p)
     t = corrections.history
 
     def like(*shape, dtype=float):
         return jax.ShapeDtypeStruct((1,) + shape, np.dtype(dtype))
 
     return Outcome(ident=like(dtype=int), theta=like(p), start=like(p), scale=like(p), status=like(dtype=int),
-                   steps=like(dtype=int), count=like(dtype=int), residuals=like(m), jacobian=like(m, p),
+                   steps=like(dtype=int), count=like(dtype=int), residuals=like(m), jacobian=like(*jacobian),
                    history_loss=like(t), history_y=like(t, p if corrections.record else 0))
 
 

@@ -78,12 +78,16 @@ class Evaluation:
     - `jacobian`: ``"forward"`` (forward-mode sensitivities) or a relative step
       ``h`` for one-sided finite differences (``dtheta = h |theta|``, ``h`` at 0),
       the approach the paper abandoned, for the robustness benchmark.
+    - `local`: the Jacobian stays in flight blocks ``(F, S C, K)``, each flight's
+      rows against its own K local unknowns (their columns: the member's slots), never
+      placed in the ``(F S C, p)`` matrix (joint fits of many flights: `freeflight._blocks`).
     """
 
     model: Model
     integrator: Integrator
     shared_steps: bool = False
     jacobian: str | float = "forward"
+    local: bool = False
 
 
 # -- flights ----------------------------------------------------------------------------
@@ -263,12 +267,17 @@ def _local(theta, fixed, coefficient_slots, initial_slots):
     return full[slots], slots
 
 
-def _placed(theta, slots, data: FlightArrays, observed, local_jacobian):
+def _placed(theta, slots, data: FlightArrays, observed, local_jacobian, local: bool = False):
     """``(r (m,), J (m, p))`` of one member from its flights' observations and local
     Jacobians: column p collects every local derivative whose slot is p (slots >= p
-    index fixed values and fall outside)."""
+    index fixed values and fall outside). With `local`, J stays in its flight blocks
+    ``(F, S C, K)`` (0 in the columns of fixed values)."""
     measured = data.mask > 0
     residuals = jnp.where(measured, (data.measured - observed) * data.weight, 0.0).ravel()
+    if local:
+        blocks = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
+        blocks = jnp.where(slots[:, None, None, :] < theta.shape[0], blocks, 0.0)
+        return residuals, blocks.reshape(blocks.shape[0], -1, blocks.shape[-1])
     placement = (slots[:, :, None] == jnp.arange(theta.shape[0])).astype(theta.dtype)  # (F, K, p)
     local_jacobian = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
     jacobian = jnp.einsum("fsck,fkp->fscp", local_jacobian, placement).reshape(residuals.shape[0], -1)
@@ -288,7 +297,7 @@ def _members(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_sl
     observed, local_jacobian = _flights(evaluation, *flat)
     observed = observed.reshape((b, f) + observed.shape[1:])
     local_jacobian = local_jacobian.reshape((b, f) + local_jacobian.shape[1:])
-    return jax.vmap(_placed)(theta, slots, data, observed, local_jacobian)
+    return jax.vmap(functools.partial(_placed, local=evaluation.local))(theta, slots, data, observed, local_jacobian)
 
 
 @functools.lru_cache(maxsize=None)
@@ -334,7 +343,22 @@ def _scaled_evaluation(evaluation, u, frame):
     m = frame.member
     theta = frame.start + frame.scale * u
     residuals, jacobian = evaluator(evaluation)(theta, m.fixed, m.coefficient_slots, m.initial_slots, m.data)
+    if evaluation.local:
+        return residuals, jacobian * local_values(frame.scale, m, 1.0)[:, None, :]
     return residuals, jacobian * frame.scale
+
+
+def local_values(vector, member: Member, fill):
+    """``(F, K)``: `vector` ``(p,)`` (of the free unknowns) at every flight's local
+    slots, `fill` at the slots of fixed values."""
+    slots = jnp.concatenate([member.coefficient_slots, member.initial_slots], axis=1)
+    p = vector.shape[0]
+    return jnp.where(slots < p, vector[jnp.minimum(slots, p - 1)], fill)
+
+
+def local_product(jacobian, du, member: Member):
+    """``J du`` ``(F S C,)`` of a Jacobian in flight blocks ``(F, S C, K)``."""
+    return jnp.einsum("fnk,fk->fn", jacobian, local_values(du, member, 0.0)).ravel()
 
 
 @_scaled.defjvp
@@ -342,7 +366,8 @@ def _scaled_jvp(evaluation, primals, tangents):
     u, frame = primals
     du, _ = tangents
     residuals, jacobian = _scaled_evaluation(evaluation, u, frame)
-    return (residuals, jacobian), (jacobian @ du, jnp.zeros_like(jacobian))
+    product = local_product(jacobian, du, frame.member) if evaluation.local else jacobian @ du
+    return (residuals, jacobian), (product, jnp.zeros_like(jacobian))
 
 
 class Objective(eqx.Module):

@@ -351,9 +351,12 @@ def check_options(solver, max_iterations) -> None:
 def corrections(problem: Problem, solver, max_iterations: int, *, slots: int = 1,
                 record: bool = True) -> _corrections.Corrections:
     """The compiled corrections a fit of `problem` runs with `solver` (a name or an
-    optimistix solver)."""
-    return _corrections.Corrections(problem.evaluation, solver, slots=slots, window=slots,
-                                    max_steps=max_iterations, record=record)
+    optimistix solver); a one-slot joint fit of many flights solves by blocks
+    (`Problem.blocks`)."""
+    blocks = problem.blocks if slots == 1 else None
+    evaluation = problem.evaluation if blocks is None else dataclasses.replace(problem.evaluation, local=True)
+    return _corrections.Corrections(evaluation, solver, slots=slots, window=slots, max_steps=max_iterations,
+                                    record=record, blocks=blocks)
 
 
 def solve(

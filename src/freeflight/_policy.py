@@ -263,7 +263,7 @@ AUTO = ("levenberg-marquardt", "damped-gauss-newton")
 SOLVERS = ("auto", "levenberg-marquardt", "damped-gauss-newton", "gauss-newton")
 
 
-def solver(name: str) -> optx.AbstractLeastSquaresSolver:
+def solver(name: str, blocks=None) -> optx.AbstractLeastSquaresSolver:
     """The optimistix solver called `name` (one of `SOLVERS` but ``"auto"``), with
     this module's tolerances; ``"gauss-newton"`` is the paper's plain, undamped
     correction.
@@ -271,18 +271,25 @@ def solver(name: str) -> optx.AbstractLeastSquaresSolver:
     Scalar array fields (optimistix's `LearningRate` holds one) are plain floats
     here: a program closing over a JAX array was dispatched, from its second call
     on, without that constant among its arguments (jax 0.10.2: "Execution supplied
-    51 arguments but compiled program expected 55")."""
+    51 arguments but compiled program expected 55").
+
+    `blocks` (`freeflight._blocks.Blocks`): the linear solves go by the block-arrow
+    structure of a joint fit (`Schur`) instead of the dense SVD (`MinimumNorm`)."""
     with jax.ensure_compile_time_eval():  # concrete even when first asked for inside a trace
-        return _solver(name)
+        return _solver(name, blocks)
 
 
-def _solver(name):
+def _solver(name, blocks=None):
+    from ._blocks import Schur
+
+    linear = MinimumNorm() if blocks is None else Schur(blocks)
     if name == "levenberg-marquardt":
-        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=MinimumNorm()), TRUST_REGION)
+        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=linear),
+                             TRUST_REGION)
     elif name == "damped-gauss-newton":
-        chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL)
+        chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL, descent=optx.NewtonDescent(linear_solver=linear))
     elif name == "gauss-newton":
-        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=MinimumNorm())
+        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=linear)
     else:
         raise ValueError(f"unknown solver {name!r}; use one of {', '.join(SOLVERS)}")
     return concrete(chosen)

@@ -41,6 +41,7 @@ import numpy as np
 
 from . import _evaluate
 from . import _policy as policy
+from ._blocks import Blocks
 from ._data import Flights, as_flights
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._evaluate import Evaluation, Member
@@ -266,6 +267,14 @@ class Problem:
         return ssr if np.isfinite(ssr) else np.inf
 
     # -- evaluation -------------------------------------------------------------------------
+
+    @functools.cached_property
+    def blocks(self) -> Blocks | None:
+        """The block-arrow structure of this fit's Jacobian (`freeflight._blocks`), or
+        None where the dense solve serves (few flights, nothing of a flight's own)."""
+        shape = np.shape(self.data.mask)
+        return Blocks.of(self.layout.coefficient_slots, self.layout.initial_slots, len(self.layout.free),
+                         shape[1] * shape[2])
 
     @property
     def evaluation(self) -> Evaluation:

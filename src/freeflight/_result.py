@@ -33,6 +33,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from . import _blocks
 from . import _statistics
 from ._corrections import STATUS
 from ._errors import IdentifiabilityWarning, ParameterError
@@ -453,6 +454,8 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     status = STATUS[int(outcome.status)]
     theta, residuals, jacobian = (np.asarray(a, dtype=float) for a in (outcome.theta, outcome.residuals,
                                                                         outcome.jacobian))
+    if jacobian.ndim == 3:  # in flight blocks (a joint fit solved by blocks)
+        jacobian = _blocks.dense(problem.blocks, jacobian)
     records = iteration_records(problem, outcome)
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))):
         theta = best_iterate(outcome)
@@ -463,7 +466,7 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     converged = status == "converged"
     layout = problem.layout
     stats = _statistics.statistics(residuals, jacobian, problem.n_observations, scaled=problem.noise.estimated,
-                                   layout=np.shape(problem.data.mask))
+                                   layout=np.shape(problem.data.mask), blocks=problem.blocks)
     sd = float(stats.sd)
     covariance = stats.covariance
     undetermined = {n for n, ok in zip(layout.free, stats.determined) if not ok}

@@ -43,6 +43,7 @@ import dataclasses
 
 import numpy as np
 
+from . import _blocks
 from ._policy import RANK_TOLERANCE
 
 #: A component of a null-space vector above this names an unknown taking part in
@@ -103,14 +104,17 @@ def information_criteria(ssr, n, p):
     return fit + 2 * p, fit + p * np.log(n)
 
 
-def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layout=None) -> Statistics:
+def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layout=None, blocks=None) -> Statistics:
     """The `Statistics` of fits with `residuals` ``(..., m)`` (0 where not measured)
     and their Jacobian ``(..., m, p)`` with respect to the free unknowns.
 
     `scaled`: the covariance is rescaled by ``sd^2`` (estimated noise); False for
     known sigmas. `layout`: ``(F, S, C)``, the residual vector's flights, stations
     and channels (``m = F S C``), for the covariance of colored residuals (see the
-    module docstring); None treats the residuals as white."""
+    module docstring); None treats the residuals as white. `blocks`: the block-arrow
+    structure of one joint fit (`freeflight._blocks`): the inverse and null space
+    come from its blocks, not from an SVD of the whole Jacobian (which a colored
+    residual model still takes)."""
     residuals = np.asarray(residuals, dtype=float)
     jacobian = np.asarray(jacobian, dtype=float)
     n_observations = np.asarray(n_observations)
@@ -126,18 +130,22 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
         # A non-finite derivative determines nothing (0); a column whose sum of
         # squares overflows is normalised by its largest entry first. Both keep
         # numbers LAPACK can take (inf or NaN in its input prints to stderr and fails).
-        jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
-        norms = np.linalg.norm(jacobian, axis=-2, keepdims=True)
-        if not np.all(np.isfinite(norms)):
-            peak = np.max(np.abs(jacobian), axis=-2, keepdims=True)
-            peak = np.where(peak > 0, peak, 1.0)
-            norms = np.where(np.isfinite(norms), norms, peak * np.linalg.norm(jacobian / peak, axis=-2, keepdims=True))
-        norms = np.where(np.isfinite(norms) & (norms > 0), norms, 1.0)
-        u, singular, vt = np.linalg.svd(jacobian / norms, full_matrices=False)
-        keep = singular > RANK_TOLERANCE * singular[..., :1]
-        inverse = np.einsum("...kp,...k,...kq->...pq", vt, np.where(keep, 1.0 / np.where(keep, singular, 1.0) ** 2, 0.0),
-                            vt)
-        scale = norms[..., 0, :]
+        if blocks is not None and jacobian.ndim == 2:  # never the whole (m, p) matrix at once
+            js, jo = (np.where(np.isfinite(a), a, 0.0) for a in blocks.split(jacobian))
+            ns, no = column_norms(js, (0, 1)), column_norms(jo, (1,))
+            js, jo = js / ns, jo / no[:, None, :]
+            scale = blocks.scatter(ns, no, p)
+            inverse, vt, null = _blocks.inverse_and_null_space(blocks, js, jo)
+            keep, u = ~null, None
+            rows_used = (np.any(js != 0, axis=-1) | np.any(jo != 0, axis=-1)).ravel()
+        else:
+            jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
+            scale = column_norms(jacobian, (-2,))
+            u, singular, vt = np.linalg.svd(jacobian / scale[..., None, :], full_matrices=False)
+            keep = singular > RANK_TOLERANCE * singular[..., :1]
+            inverse = np.einsum("...kp,...k,...kq->...pq", vt,
+                                np.where(keep, 1.0 / np.where(keep, singular, 1.0) ** 2, 0.0), vt)
+            rows_used = np.any(jacobian != 0, axis=-1)
         variance = sd**2 if scaled else np.ones_like(sd)
         covariance = variance[..., None, None] * inverse / (scale[..., :, None] * scale[..., None, :])
         undetermined = np.einsum("...k,...kp->...p", ~keep, np.abs(vt) > INVOLVED) > 0
@@ -152,11 +160,21 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
         if layout is not None:
             shape = residuals.shape[:-1] + tuple(layout)
             r = residuals.reshape(shape)
-            mask = (r != 0) | np.any(jacobian != 0, axis=-1).reshape(shape)
-            basis = (u * keep[..., None, :]).reshape(shape + (u.shape[-1],))  # the columns' span, orthonormal
-            order, lag1 = residual_orders(r, mask)
+            mask = (r != 0) | rows_used.reshape(shape)
+            if u is None:  # P's rows by blocks: P[t, t'] = left[t] . right[t'] within a flight
+                left, right = _blocks.projection_rows(blocks, js, jo, inverse)
+                left, right = (a.reshape(shape + a.shape[-1:]) for a in (left, right))
+            else:
+                left = right = (u * keep[..., None, :]).reshape(shape + (u.shape[-1],))
+            order, lag1 = residual_orders(r, mask, projection_lags(left, right, r.shape[-2]))
             if np.any(order > 0):
-                jn = (jacobian / norms).reshape(shape + (p,))
+                if u is None:  # the residual model needs the columns' span
+                    jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
+                    u, singular, _ = np.linalg.svd(jacobian / scale[..., None, :], full_matrices=False)
+                    u = u * (singular > RANK_TOLERANCE * singular[..., :1])[..., None, :]
+                basis = (u * keep[..., None, :] if u.shape[-1] == keep.shape[-1] else u).reshape(
+                    shape + (u.shape[-1],))  # the columns' span, orthonormal
+                jn = (jacobian / scale[..., None, :]).reshape(shape + (p,))
 
                 autocovariance, fits = residual_models(r, mask, basis, order)
                 grams = lag_grams(jn, min(2 * autocovariance.shape[-2] + 8, jn.shape[-3] - 1))
@@ -275,6 +293,18 @@ def _satterthwaite(jn, fits, order, variances, covariance, white_dof) -> np.ndar
 # Arrays are laid out (..., F, S, C): flights, stations, channels; lags count stations.
 
 
+def column_norms(a, axes):
+    """The norms of the columns of `a` over `axes` (the rows), 1 where a column is 0
+    or not finite; a column whose sum of squares overflows is normalised by its
+    largest entry first."""
+    norms = np.sqrt(np.sum(a**2, axis=axes))
+    if not np.all(np.isfinite(norms)):
+        peak = np.max(np.abs(a), axis=axes, keepdims=True)
+        peak = np.where(peak > 0, peak, 1.0)
+        norms = np.where(np.isfinite(norms), norms, np.squeeze(peak, axis=axes) * np.sqrt(np.sum((a / peak) ** 2, axis=axes)))
+    return np.where(np.isfinite(norms) & (norms > 0), norms, 1.0)
+
+
 def _lagged_sum(a, k):
     """``sum over flights and stations s of a[s] * a[s + k]`` of ``a`` ``(..., F, S,
     C)``: ``(..., C)``."""
@@ -282,19 +312,42 @@ def _lagged_sum(a, k):
     return np.sum(a[..., : n - k, :] * a[..., k:, :], axis=(-3, -2))
 
 
-def residual_orders(r, mask):
+def residual_orders(r, mask, fitted=None):
     """``(order, lag1)`` ``(..., C)``: each channel's autoregressive order by BIC
     (0..`MAX_AR_ORDER`, Yule-Walker on the sample autocovariances pooled over the
-    flights) and its lag-1 sample autocorrelation."""
+    flights) and its lag-1 sample autocorrelation.
+
+    `fitted` ``(..., L, C)`` (`projection_lags`): ``sum_s P[s, s + k]`` of the fit's
+    projection P, per lag k and channel. A fit absorbs part of white noise and leaves
+    its residuals correlated, ``E r_s r_{s+k} = sigma^2 (delta_k0 - P[s, s+k])``
+    (about -p/n at lag 1: with hundreds of flights each fitting its own initial
+    conditions, enough for BIC to choose an order); the autocovariances the order is
+    chosen from have that part taken out (the lag-1 correlation reported is the
+    sample's)."""
     top = int(min(MAX_AR_ORDER, max(r.shape[-2] - 2, 0)))
     count = np.maximum(np.sum(mask, axis=(-3, -2)), 1).astype(float)
-    gamma = np.stack([_lagged_sum(r, k) for k in range(top + 1)], axis=-2) / count[..., None, :]
+    sums = np.stack([_lagged_sum(r, k) for k in range(top + 1)], axis=-2)
+    gamma = sums / count[..., None, :]
+    lag1 = gamma[..., 1, :] / np.where(gamma[..., 0, :] > 0, gamma[..., 0, :], 1.0) if top >= 1 else 0 * count
+    if fitted is not None and top >= 1:
+        sigma2 = sums[..., 0, :] / np.maximum(count - fitted[..., 0, :], 1.0)  # unbiased under white noise
+        gamma = np.concatenate([sigma2[..., None, :], (sums[..., 1:, :] + sigma2[..., None, :] * fitted[..., 1:top + 1, :])
+                                / count[..., None, :]], axis=-2)
     _, innovation = _levinson(gamma, top)
     bic = count[..., None, :] * np.log(np.maximum(innovation, 1e-300)) + np.arange(top + 1)[:, None] * np.log(count)[
         ..., None, :]
     order = np.where(gamma[..., 0, :] > 0, np.argmin(bic, axis=-2), 0)
-    lag1 = gamma[..., 1, :] / np.where(gamma[..., 0, :] > 0, gamma[..., 0, :], 1.0) if top >= 1 else 0 * count
     return order, lag1
+
+
+def projection_lags(left, right, n_stations: int):
+    """``sum over flights and stations s of P[s, s + k]`` ``(..., L, C)`` for lags
+    k = 0..`MAX_AR_ORDER` (or fewer stations), per channel, with the projection's
+    entries within a flight and channel ``P[s, s'] = left[s] . right[s']``
+    (``(..., F, S, C, q)``: the orthonormal basis twice, or `freeflight._blocks.projection_rows`)."""
+    top = int(min(MAX_AR_ORDER, max(n_stations - 2, 0)))
+    return np.stack([np.sum(left[..., : n_stations - k, :, :] * right[..., k:, :, :], axis=(-4, -3, -1))
+                     for k in range(top + 1)], axis=-2)
 
 
 def _levinson(gamma, top):

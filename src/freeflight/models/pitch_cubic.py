@@ -30,6 +30,7 @@ import functools
 
 import numpy as np
 
+from .._blocks import MIN_FLIGHTS, lstsq as block_lstsq
 from .._model import Example, Model
 from .._start import (carry_back, check_finite, cumulative, damped_sinusoids, fair, measured,
                       oscillation_estimate)
@@ -171,26 +172,35 @@ def _eq_a2(model, flights, fixed, system=None):
     `flights`, if already computed)."""
     coefficients = ("C1", "C2", "C3", "C4")
     free = [c for c in coefficients if c not in fixed]
-    rows, rhs, blocks = [], [], []
-    for f, flight, x, alpha, columns in _a2_system(flights) if system is None else system:
-        known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
-        local = np.zeros((len(x), 2 * len(flights)))
-        local[:, 2 * f], local[:, 2 * f + 1] = 1.0, x - x[0]
-        rows.append(np.column_stack([local] + [columns[c] for c in free]))
-        rhs.append(alpha - known)
-        blocks.append((f, flight, x[0]))
-    if not rows:
+    system = _a2_system(flights) if system is None else system
+    if not system:
         return {}
-    design, rhs = np.vstack(rows), np.concatenate(rhs)
-    check_finite(design, rhs)  # LAPACK on non-finite input writes to stderr
-    solution, *_ = np.linalg.lstsq(design, rhs, rcond=None)
+    n = max(len(x) for _, _, x, _, _ in system)
+    shared, own, rhs = np.zeros((len(system), n, len(free))), np.zeros((len(system), n, 2)), np.zeros((len(system), n))
+    blocks = []
+    for b, (f, flight, x, alpha, columns) in enumerate(system):
+        known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
+        own[b, : len(x)] = np.column_stack([np.ones(len(x)), x - x[0]])
+        shared[b, : len(x)] = np.column_stack([columns[c] for c in free]) if free else np.zeros((len(x), 0))
+        rhs[b, : len(x)] = alpha - known
+        blocks.append((f, flight, x[0]))
+    check_finite(shared, own, rhs)  # LAPACK on non-finite input writes to stderr
+    if len(system) >= MIN_FLIGHTS:  # block-arrow: each flight's alpha(x1) and K eliminated (freeflight._blocks)
+        coefficient_values, local = block_lstsq(shared, own, rhs)
+    else:
+        design = np.zeros((len(system), n, 2 * len(system) + len(free)))
+        for b in range(len(system)):
+            design[b, :, 2 * b: 2 * b + 2] = own[b]
+        design[:, :, 2 * len(system):] = shared
+        design = design.reshape(len(system) * n, -1)
+        solution, *_ = np.linalg.lstsq(design, rhs.ravel(), rcond=None)
+        local, coefficient_values = solution[: 2 * len(system)].reshape(-1, 2), solution[2 * len(system):]
     values = {c: fixed.get(c, 0.0) for c in coefficients}
-    values.update(zip(free, solution[2 * len(flights):]))
+    values.update(zip(free, coefficient_values))
     if not values["C3"] > 0:  # not oscillatory: no useful estimate
         return {}
     start = dict(values)
-    index = np.array([f for f, _, _ in blocks])
-    a1, k = solution[2 * index], solution[2 * index + 1]
+    a1, k = local[:, 0], local[:, 1]
     da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
     state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, _, x1 in blocks]))
     for b, (_, flight, _) in enumerate(blocks):
