@@ -219,4 +219,6 @@ def test_a_periodic_static_moment_is_named_as_such_or_as_its_cubic_with_the_riva
     top = diagnosis.findings[0]
     term = "alpha'' ~ sin(2 alpha)"
     assert top.label == term or (top.label == "C4" and term in top.rivals), diagnosis.summary()
+    if top.label == term and "C4" in top.rivals:  # the term's physical reading is the registry's
+        assert "read physically, as the registered C4" in top.cause, top.cause
     assert not diagnosis.remaining, diagnosis.remaining

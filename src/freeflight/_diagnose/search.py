@@ -340,9 +340,10 @@ def _attributed(finding, tried, checks) -> Finding:
     between them), the shared unknowns it moved by more than a standard error, and
     whether it moves a flight that the base fit's checks cleared while they flagged
     another."""
-    rivals = tuple(f.label for f in tried if f is not finding and f.after is not None and f.converged
-                   and not _same_as_registered(f) and math.isfinite(f.delta_bic)
-                   and f.delta_bic - finding.delta_bic < RIVAL_MARGIN)
+    close = [f for f in tried if f is not finding and f.after is not None and f.converged
+             and not _same_as_registered(f) and math.isfinite(f.delta_bic)
+             and f.delta_bic - finding.delta_bic < RIVAL_MARGIN]
+    rivals = tuple(f.label for f in close)
     before, after = finding.before, finding.after
     moved = {}
     flights = set(before.flights.names)
@@ -356,6 +357,9 @@ def _attributed(finding, tried, checks) -> Finding:
     if rivals:
         cause += (f"; but the data do not tell it from {', '.join(rivals)} (BIC within {RIVAL_MARGIN:g}): "
                   "the cause is not determined")
+    physical = [f for f in close if f.effect != library.name]
+    if finding.effect == library.name and physical:  # a term near a registered effect: its physical reading
+        cause += f"; read physically, as the registered {physical[0].label}: {physical[0].cause}"
     if moved:
         cause += "; it moves the shared " + ", ".join(f"{n} by {v:+.1f} standard errors" for n, v in moved.items())
     flagged = {c.flight for c in checks if c.flagged}
