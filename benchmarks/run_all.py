@@ -1,4 +1,4 @@
-"""Run every benchmark table (B1-B5) and write benchmarks/results/*.json.
+"""Run every benchmark table (B1-B8) and write benchmarks/results/*.json.
 
 Usage: ``python benchmarks/run_all.py [--quick] [--only b1 b3 ...]``
 
@@ -22,8 +22,12 @@ SCRIPTS = {
     "b3": "b3_throughput.py",
     "b4": "b4_robustness.py",
     "b5": "b5_jacobian_accuracy.py",
+    "b6": "b6_noise_cost.py",
+    "b7": "b7_diagnosis_round.py",
+    "b8": "b8_joint_fits.py",
 }
-QUICK = {"b1": ["--quick"], "b2": ["--quick"], "b3": ["--quick"], "b4": ["--quick"], "b5": []}
+QUICK = {"b1": ["--quick"], "b2": ["--quick"], "b3": ["--quick"], "b4": ["--quick"], "b5": [], "b6": [], "b7": [],
+         "b8": []}
 
 
 def main(argv=None):

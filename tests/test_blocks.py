@@ -105,7 +105,7 @@ def test_a_joint_fit_by_blocks_equals_the_dense_fit(monkeypatch):
     data = []
     for i in range(12):
         a0, da0 = list(GEMINI_FLIGHTS.values())[i % 4]
-        alpha = ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a0 * (0.8 + 0.05 * i), "dalpha0": da0}, x)
+        alpha = ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a0 * (0.6 + 0.03 * i), "dalpha0": da0}, x)
         data.append(ff.Flight(f"f{i:02d}", x, {"alpha": alpha + rng.normal(0, 0.3, x.size)}))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -134,7 +134,7 @@ class FitResult:
     ssr: float
     n_observations: int
     warnings: tuple[str, ...]
-    jacobian: np.ndarray
+    stored_jacobian: np.ndarray  # (m, p), or (F, S C, K) in flight blocks (a joint fit by blocks): see `jacobian`
     steps: int = 0
     start: str = "data"
     start_values: Mapping[str, float] = dataclasses.field(default_factory=dict)
@@ -340,6 +340,15 @@ class FitResult:
         return text
 
     @property
+    def jacobian(self) -> np.ndarray:
+        """The Jacobian ``(m, p)`` of the residual vector with respect to `free` at the
+        solution (a joint fit by blocks keeps it in flight blocks and places it here
+        on request: ``m x p`` values)."""
+        if self.stored_jacobian.ndim == 3:
+            return _readonly(_blocks.dense(self.problem.blocks, self.stored_jacobian))
+        return self.stored_jacobian
+
+    @property
     def chi_square(self) -> float | None:
         """``sum ((measured - fitted) / sigma)^2`` for known sigmas; None where the fit
         estimated the noise."""
@@ -454,8 +463,6 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     status = STATUS[int(outcome.status)]
     theta, residuals, jacobian = (np.asarray(a, dtype=float) for a in (outcome.theta, outcome.residuals,
                                                                         outcome.jacobian))
-    if jacobian.ndim == 3:  # in flight blocks (a joint fit solved by blocks)
-        jacobian = _blocks.dense(problem.blocks, jacobian)
     records = iteration_records(problem, outcome)
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))):
         theta = best_iterate(outcome)
@@ -518,7 +525,7 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
         ssr=float(stats.ssr),
         n_observations=problem.n_observations,
         warnings=tuple(messages),
-        jacobian=_readonly(jacobian),
+        stored_jacobian=_readonly(jacobian),
         steps=int(outcome.steps),
         noise=types.MappingProxyType(_noise_levels(problem, float(stats.sd))),
         noise_model=problem.noise.kind,

@@ -114,11 +114,13 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
     module docstring); None treats the residuals as white. `blocks`: the block-arrow
     structure of one joint fit (`freeflight._blocks`): the inverse and null space
     come from its blocks, not from an SVD of the whole Jacobian (which a colored
-    residual model still takes)."""
+    residual model still takes); the Jacobian may then be in flight blocks
+    ``(F, n, K)``."""
     residuals = np.asarray(residuals, dtype=float)
     jacobian = np.asarray(jacobian, dtype=float)
     n_observations = np.asarray(n_observations)
-    p = jacobian.shape[-1]
+    local = blocks is not None and jacobian.ndim == 3  # in flight blocks (F, n, K)
+    p = blocks.n_free if local else jacobian.shape[-1]
     ssr = np.sum(residuals**2, axis=-1)
     dof = np.maximum(n_observations - p, 1)
     sd = np.sqrt(ssr / dof)
@@ -130,8 +132,9 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
         # A non-finite derivative determines nothing (0); a column whose sum of
         # squares overflows is normalised by its largest entry first. Both keep
         # numbers LAPACK can take (inf or NaN in its input prints to stderr and fails).
-        if blocks is not None and jacobian.ndim == 2:  # never the whole (m, p) matrix at once
-            js, jo = (np.where(np.isfinite(a), a, 0.0) for a in blocks.split(jacobian))
+        if local or (blocks is not None and jacobian.ndim == 2):  # never the whole (m, p) matrix at once
+            js, jo = (np.where(np.isfinite(a), a, 0.0)
+                      for a in (blocks.split_local(jacobian) if local else blocks.split(jacobian)))
             ns, no = column_norms(js, (0, 1)), column_norms(jo, (1,))
             js, jo = js / ns, jo / no[:, None, :]
             scale = blocks.scatter(ns, no, p)
@@ -168,6 +171,8 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
                 left = right = (u * keep[..., None, :]).reshape(shape + (u.shape[-1],))
             order, lag1 = residual_orders(r, mask, projection_lags(left, right, r.shape[-2]))
             if np.any(order > 0):
+                if local:
+                    jacobian = _blocks.dense(blocks, jacobian)
                 if u is None:  # the residual model needs the columns' span
                     jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
                     u, singular, _ = np.linalg.svd(jacobian / scale[..., None, :], full_matrices=False)
