@@ -34,20 +34,20 @@ def test_schur_solve_and_inverse_equal_the_dense_ones(damping, zero_column):
     p = jacobian.shape[1]
     assert blocks is not None and blocks.n_free == p
     js, jo = blocks.split(jacobian)
-    probes = blocks.probes(p)
+    probes = blocks.probes()
     assert np.array_equal(np.concatenate(blocks.from_probes(probes @ jacobian.T), axis=2),
                           np.concatenate((js, jo), axis=2))  # one product per own position gives every flight's
     factor = Factor.of(js, jo, damping)
-    step = blocks.scatter(*factor.solve(*blocks.gradient(js, jo, residuals)), p)
+    step = blocks.scatter(*factor.solve(*blocks.gradient(js, jo, residuals)))
     normal = jacobian.T @ jacobian + damping * np.eye(p)
     dense = np.linalg.pinv(normal, rcond=1e-13) @ (jacobian.T @ residuals)
     np.testing.assert_allclose(step, dense, rtol=1e-10, atol=1e-12)
     if damping == 0.0:
-        np.testing.assert_allclose(dense_inverse(blocks, factor, p), np.linalg.pinv(normal, rcond=1e-13),
+        np.testing.assert_allclose(dense_inverse(blocks, factor), np.linalg.pinv(normal, rcond=1e-13),
                                    rtol=1e-10, atol=1e-12)
         assert int(factor.rank) == p - zero_column
     shared, own = blocks.gather(np.arange(p, dtype=float))
-    np.testing.assert_array_equal(blocks.scatter(shared, own, p), np.arange(p, dtype=float))
+    np.testing.assert_array_equal(blocks.scatter(shared, own), np.arange(p, dtype=float))
 
 
 def test_few_flights_or_nothing_own_are_dense():

@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 
+from ._policy import Undifferentiated
+
 #: Joint fits of at least this many flights are solved by blocks (measured in
 #: benchmarks/b8_joint_fits.py: below it the dense solve is as fast).
 MIN_FLIGHTS = 8
@@ -111,12 +113,12 @@ class Blocks:
     def _own_index(self) -> np.ndarray:
         return np.asarray(self.own, dtype=int).reshape(self.n_flights, -1)
 
-    def probes(self, n_free: int) -> np.ndarray:
+    def probes(self) -> np.ndarray:
         """``(ps + k, p)``: a unit vector per shared unknown, then one vector per own
         position j with a 1 at every flight's j-th own unknown (their columns touch
         disjoint rows, so one product of the Jacobian gives them all)."""
         own = self._own_index()
-        out = np.zeros((len(self.shared) + own.shape[1], n_free))
+        out = np.zeros((len(self.shared) + own.shape[1], self.n_free))
         out[np.arange(len(self.shared)), list(self.shared)] = 1.0
         for j in range(own.shape[1]):
             used = own[:, j][own[:, j] >= 0]
@@ -164,8 +166,9 @@ class Blocks:
         own = self._own_index()
         return vector[np.asarray(self.shared, dtype=int)], xp.where(own >= 0, vector[np.maximum(own, 0)], 0.0)
 
-    def scatter(self, shared, own, n_free: int):
+    def scatter(self, shared, own):
         """``(v_s, v_o)`` back into a flat ``(p,)`` vector."""
+        n_free = self.n_free
         index = self._own_index()
         keep = index >= 0
         if isinstance(shared, jax.Array) or isinstance(own, jax.Array):
@@ -191,10 +194,12 @@ class Factor(eqx.Module):
 
     b: object  # (F, ps, k) B_f
     c_inv: object  # (F, k, k) C_f^-1
-    c_rank: object  # (F,)
+    c_null: object  # (F, k, k) eigenvectors of C_f (columns), and (F, k) which of them are null
+    c_kept: object
     bc: object  # (F, ps, k) B_f C_f^-1
     s_inv: object  # (ps, ps) S^-1
-    s_rank: object  # ()
+    s_null: object  # (ps, ps) eigenvectors of S, and (ps,) which are null
+    s_kept: object
 
     @classmethod
     def of(cls, js, jo, damping=0.0) -> "Factor":
@@ -203,11 +208,11 @@ class Factor(eqx.Module):
         a = xp.einsum("fni,fnj->ij", js, js) + damping * xp.eye(ps)
         b = xp.einsum("fni,fnj->fij", js, jo)
         c = xp.einsum("fni,fnj->fij", jo, jo) + damping * xp.eye(k)
-        c_inv, c_rank = _pinv(xp, c)
+        c_inv, c_vectors, c_kept = _pinv(xp, c)
         bc = xp.einsum("fik,fkl->fil", b, c_inv)
         schur = a - xp.einsum("fil,fjl->ij", bc, b)
-        s_inv, s_rank = _pinv(xp, 0.5 * (schur + schur.T))
-        return cls(b, c_inv, c_rank, bc, s_inv, s_rank)
+        s_inv, s_vectors, s_kept = _pinv(xp, 0.5 * (schur + schur.T))
+        return cls(b, c_inv, c_vectors, c_kept, bc, s_inv, s_vectors, s_kept)
 
     def solve(self, gs, go):
         """``(J^T J + damping I)^-1 g`` for ``g = (g_s, g_o)``: ``(d_s, d_o)``."""
@@ -218,7 +223,8 @@ class Factor(eqx.Module):
 
     @property
     def rank(self):
-        return self.s_rank + _xp(self.c_rank).sum(self.c_rank)
+        xp = _xp(self.s_kept, self.c_kept)
+        return xp.sum(self.s_kept) + xp.sum(self.c_kept)
 
     def inverse(self):
         """The shared rows of ``(J^T J)^-1`` as blocks: ``(shared (ps, ps), cross
@@ -228,22 +234,23 @@ class Factor(eqx.Module):
 
 def _pinv(xp, matrix):
     """The pseudo-inverse of symmetric positive semi-definite matrices ``(..., n, n)``
-    by eigendecomposition, and their ranks."""
+    by eigendecomposition, their eigenvectors (columns) and which eigenvalues it kept
+    (the others are the null space)."""
     if matrix.shape[-1] == 0:
-        return matrix, xp.zeros(matrix.shape[:-2], int)
+        return matrix, matrix, xp.zeros(matrix.shape[:-1], bool)
     values, vectors = xp.linalg.eigh(matrix)
     top = xp.max(xp.abs(values), axis=-1, keepdims=True)
     keep = values > RANK_TOLERANCE * matrix.shape[-1] * xp.where(top > 0, top, 1.0)
     inverse = xp.where(keep, 1.0 / xp.where(keep, values, 1.0), 0.0)
-    return xp.einsum("...ij,...j,...kj->...ik", vectors, inverse, vectors), xp.sum(keep, axis=-1)
+    return xp.einsum("...ij,...j,...kj->...ik", vectors, inverse, vectors), vectors, keep
 
 
-def dense_inverse(blocks: Blocks, factor: Factor, n_free: int) -> np.ndarray:
+def dense_inverse(blocks: Blocks, factor: Factor) -> np.ndarray:
     """The whole ``(J^T J)^-1`` ``(p, p)`` (NumPy) from a NumPy `factor`."""
     shared, cross = factor.inverse()
     index = blocks._own_index()
     s = list(blocks.shared)
-    out = np.zeros((n_free, n_free))
+    out = np.zeros((blocks.n_free, blocks.n_free))
     out[np.ix_(s, s)] = shared
     bc = factor.bc  # (F, ps, k)
     for f in range(blocks.n_flights):
@@ -278,7 +285,7 @@ def gain(blocks: Blocks, residuals, jacobian):
 def column_norms(blocks: Blocks, jacobian):
     """The column norms ``(p,)`` of a Jacobian in flight blocks ``(F, n, K)``."""
     js, jo = blocks.split_local(jacobian)
-    return blocks.scatter(jnp.sqrt(jnp.sum(js**2, axis=(0, 1))), jnp.sqrt(jnp.sum(jo**2, axis=1)), blocks.n_free)
+    return blocks.scatter(jnp.sqrt(jnp.sum(js**2, axis=(0, 1))), jnp.sqrt(jnp.sum(jo**2, axis=1)))
 
 
 def dense(blocks: Blocks, jacobian: np.ndarray) -> np.ndarray:
@@ -296,11 +303,7 @@ def dense(blocks: Blocks, jacobian: np.ndarray) -> np.ndarray:
 # -- the linear solver optimistix calls ------------------------------------------------------
 
 
-class _Structure(eqx.Module):
-    value: object = eqx.field(static=True)
-
-
-class Schur(lx.AbstractLinearSolver):
+class Schur(Undifferentiated):
     """The least-squares solution of a joint fit's (damped) linearisation by blocks,
     for optimistix's descents: Levenberg-Marquardt's operator ``d -> (J d, sqrt(lambda)
     d)`` or Gauss-Newton's ``d -> J d``. The blocks are read by ``ps + k`` products of
@@ -311,8 +314,7 @@ class Schur(lx.AbstractLinearSolver):
 
     def init(self, operator, options):
         del options
-        p = self.blocks.n_free
-        probes = jnp.asarray(self.blocks.probes(p), dtype=jnp.float64)
+        probes = jnp.asarray(self.blocks.probes(), dtype=jnp.float64)
         out = jax.vmap(operator.mv)(probes)
         if isinstance(out, tuple):  # (J d, sqrt(lambda) d)
             columns, damped = out
@@ -320,27 +322,18 @@ class Schur(lx.AbstractLinearSolver):
         else:
             columns, root = out, jnp.zeros((), probes.dtype)
         js, jo = self.blocks.from_probes(columns)
-        return (js, jo, root, Factor.of(js, jo, root**2)), _Structure(operator.in_structure())
+        return js, jo, root, Factor.of(js, jo, root**2)
 
     def compute(self, state, vector, options):
         del options
-        (js, jo, root, factor), _ = state
+        js, jo, root, factor = state
         residuals, damped = vector if isinstance(vector, tuple) else (vector, None)
         gs, go = self.blocks.gradient(js, jo, residuals)
         if damped is not None:
             vs, vo = self.blocks.gather(damped)
             gs, go = gs + root * vs, go + root * vo
         ds, do = factor.solve(gs, go)
-        return self.blocks.scatter(ds, do, self.blocks.n_free), lx.RESULTS.successful, {}
-
-    def transpose(self, state, options):
-        raise NotImplementedError("Schur is not differentiated")
-
-    def conj(self, state, options):
-        return state, {}
-
-    def assume_full_rank(self):
-        return False
+        return self.blocks.scatter(ds, do), lx.RESULTS.successful, {}
 
 
 def inverse_and_null_space(blocks: Blocks, js: np.ndarray, jo: np.ndarray):
@@ -352,28 +345,18 @@ def inverse_and_null_space(blocks: Blocks, js: np.ndarray, jo: np.ndarray):
     (``v_s``, ``-C_f^-1 B_f^T v_s``)."""
     p = blocks.n_free
     factor = Factor.of(js, jo)
-    inverse = dense_inverse(blocks, factor, p)
+    inverse = dense_inverse(blocks, factor)
     rows = []
     index = blocks._own_index()
-    c = np.einsum("fni,fnj->fij", jo, jo)
-    values, vectors = np.linalg.eigh(c)
-    scale = max(float(np.max(values, initial=0.0)), 1.0)
-    for f, j in zip(*np.nonzero(values <= RANK_TOLERANCE * max(p, 1) * scale)):
+    for f, j in zip(*np.nonzero(~factor.c_kept)):
         keep = index[f] >= 0
-        if not keep.any() or not np.any(np.abs(vectors[f][keep, j]) > 0):
-            continue
         row = np.zeros(p)
-        row[index[f][keep]] = vectors[f][keep, j]
-        norm = np.linalg.norm(row)
-        if norm > 0.5:  # a direction among the flight's real unknowns (not padding)
-            rows.append(row / norm)
-    a = np.einsum("fni,fnj->ij", js, js)
-    schur = a - np.einsum("fil,fjl->ij", factor.bc, factor.b)
-    values, vectors = np.linalg.eigh(0.5 * (schur + schur.T))
-    for j in np.flatnonzero(values <= RANK_TOLERANCE * max(p, 1) * max(float(np.max(values, initial=0.0)), 1.0)):
-        v = vectors[:, j]
-        own = -np.einsum("fil,i->fl", factor.bc, v)  # -C_f^-1 B_f^T v per flight
-        row = blocks.scatter(v, own, p)
+        row[index[f][keep]] = factor.c_null[f][keep, j]
+        if np.linalg.norm(row) > 0.5:  # a direction among the flight's real unknowns (not padding)
+            rows.append(row / np.linalg.norm(row))
+    for j in np.flatnonzero(~factor.s_kept):
+        v = factor.s_null[:, j]
+        row = blocks.scatter(v, -np.einsum("fil,i->fl", factor.bc, v))  # (v_s, -C_f^-1 B_f^T v_s)
         rows.append(row / np.linalg.norm(row))
     null_space = np.zeros((p, p))
     null = np.zeros(p, dtype=bool)

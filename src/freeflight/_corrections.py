@@ -70,7 +70,8 @@ class Corrections:
     - `record`: keep every accepted iterate's unknowns (``history_y``), for the
       iteration log; the losses are always kept.
     - `blocks`: the block-arrow structure of a one-member joint fit
-      (`freeflight._blocks`): its linear solves and noise floor go by blocks.
+      (`freeflight._blocks`): its Jacobian stays in flight blocks
+      (`Evaluation.local`, set here) and its linear solves and noise floor go by blocks.
     """
 
     evaluation: Evaluation
@@ -80,6 +81,10 @@ class Corrections:
     max_steps: int = policy.MAX_ITERATIONS
     record: bool = False
     blocks: Blocks | None = None
+
+    def __post_init__(self):
+        if self.blocks is not None and not self.evaluation.local:
+            object.__setattr__(self, "evaluation", dataclasses.replace(self.evaluation, local=True))
 
     @property
     def history(self) -> int:
@@ -140,7 +145,7 @@ class Outcome(eqx.Module):
 def _jacobian_shape(corrections: Corrections, mask_shape, p: int) -> tuple:
     """The shape of a member's Jacobian in the corrections: ``(m, p)``, or in flight
     blocks ``(F, S C, K)`` for a joint fit solved by blocks."""
-    if corrections.evaluation.local:
+    if corrections.blocks is not None:
         f, s, c = mask_shape
         return (f, s * c, len(corrections.evaluation.model.parameters))
     return (int(np.prod(mask_shape)), p)
@@ -148,11 +153,9 @@ def _jacobian_shape(corrections: Corrections, mask_shape, p: int) -> tuple:
 
 def _column_scale(corrections: Corrections, jacobian):
     """`policy.column_scale` of a dense Jacobian or one in flight blocks."""
-    if not corrections.evaluation.local:
+    if corrections.blocks is None:
         return policy.column_scale(jacobian)
-    norms = column_norms(corrections.blocks, jacobian)
-    usable = jnp.isfinite(norms) & (norms > 0)
-    return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)
+    return policy.scale_of_norms(column_norms(corrections.blocks, jacobian))
 
 
 def _where(condition, new, old):
@@ -264,7 +267,7 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
         steps=steps,
         count=count,
         residuals=residuals,
-        jacobian=jacobian / (local_values(frame.scale, member, 1.0)[:, None, :] if corrections.evaluation.local
+        jacobian=jacobian / (local_values(frame.scale, member, 1.0)[:, None, :] if corrections.blocks is not None
                              else frame.scale),
         history_loss=history_loss,
         history_y=history_y,

@@ -274,12 +274,11 @@ def _placed(theta, slots, data: FlightArrays, observed, local_jacobian, local: b
     ``(F, S C, K)`` (0 in the columns of fixed values)."""
     measured = data.mask > 0
     residuals = jnp.where(measured, (data.measured - observed) * data.weight, 0.0).ravel()
+    local_jacobian = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
     if local:
-        blocks = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
-        blocks = jnp.where(slots[:, None, None, :] < theta.shape[0], blocks, 0.0)
+        blocks = jnp.where(slots[:, None, None, :] < theta.shape[0], local_jacobian, 0.0)
         return residuals, blocks.reshape(blocks.shape[0], -1, blocks.shape[-1])
     placement = (slots[:, :, None] == jnp.arange(theta.shape[0])).astype(theta.dtype)  # (F, K, p)
-    local_jacobian = jnp.where(measured[..., None], -local_jacobian * data.weight[..., None], 0.0)
     jacobian = jnp.einsum("fsck,fkp->fscp", local_jacobian, placement).reshape(residuals.shape[0], -1)
     return residuals, jacobian
 

@@ -247,14 +247,15 @@ def poor_fit(result: FitResult) -> str | None:
     problem, limit = result.problem, policy.POOR_FIT
     mask = np.asarray(problem.data.mask) > 0
     residuals = residuals_in_units(problem, result.residual_vector)
-    measured = np.abs(np.asarray(problem.data.measured))
+    values = np.asarray(problem.data.measured)
+    measured = np.abs(values)
     x = np.asarray(problem.data.x)
     names = list(result.flights.names)
     rms = lambda r: float(np.sqrt(np.mean(r**2))) if r.size else 0.0  # noqa: E731
     for k, channel in enumerate(result.model.channel_names):
         exact = policy.EXACT_SHARE * float(np.max(measured[..., k][mask[..., k]], initial=0.0))
         own = [rms(residuals[i, :, k][mask[i, :, k]]) for i in range(len(names))]
-        spread = [_noise.scatter(x[i][mask[i, :, k]], np.asarray(problem.data.measured)[i, :, k][mask[i, :, k]])
+        spread = [_noise.scatter(x[i][mask[i, :, k]], values[i, :, k][mask[i, :, k]])
                   for i in range(len(names))]
         usable = [i for i, s in enumerate(spread) if np.isfinite(s)]
         if usable:
@@ -353,10 +354,8 @@ def corrections(problem: Problem, solver, max_iterations: int, *, slots: int = 1
     """The compiled corrections a fit of `problem` runs with `solver` (a name or an
     optimistix solver); a one-slot joint fit of many flights solves by blocks
     (`Problem.blocks`)."""
-    blocks = problem.blocks if slots == 1 else None
-    evaluation = problem.evaluation if blocks is None else dataclasses.replace(problem.evaluation, local=True)
-    return _corrections.Corrections(evaluation, solver, slots=slots, window=slots, max_steps=max_iterations,
-                                    record=record, blocks=blocks)
+    return _corrections.Corrections(problem.evaluation, solver, slots=slots, window=slots, max_steps=max_iterations,
+                                    record=record, blocks=problem.blocks if slots == 1 else None)
 
 
 def solve(

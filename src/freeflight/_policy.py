@@ -204,7 +204,21 @@ class _Structure(eqx.Module):
     value: object = eqx.field(static=True)
 
 
-class MinimumNorm(lx.AbstractLinearSolver):
+class Undifferentiated(lx.AbstractLinearSolver):
+    """What the least-squares solvers here share: never differentiated (the
+    corrections' Jacobian is an output, not a function), real, and of any rank."""
+
+    def transpose(self, state, options):
+        raise NotImplementedError(f"{type(self).__name__} is not differentiated")
+
+    def conj(self, state, options):
+        return state, {}
+
+    def assume_full_rank(self):
+        return False
+
+
+class MinimumNorm(Undifferentiated):
     """The minimum-norm least-squares solution by SVD (as `lx.SVD`, with its cutoff),
     one SVD per member under `vmap` (`per_member`): the linear solver of every
     optimistix solver here. It leaves an unknown with a zero Jacobian column (an
@@ -223,15 +237,6 @@ class MinimumNorm(lx.AbstractLinearSolver):
         parts = jnp.split(solution, np.cumsum([leaf.size for leaf in leaves])[:-1])
         value = jax.tree.unflatten(treedef, [p.reshape(leaf.shape) for p, leaf in zip(parts, leaves)])
         return value, lx.RESULTS.successful, {"rank": jnp.sum(mask)}
-
-    def transpose(self, state, options):
-        raise NotImplementedError("MinimumNorm is not differentiated")
-
-    def conj(self, state, options):
-        return state, {}
-
-    def assume_full_rank(self):
-        return False
 
 
 class DampedGaussNewton(optx.AbstractGaussNewton):
@@ -317,6 +322,10 @@ def column_scale(jacobian):
     that moves the residuals by one unit (1 where a column is zero or not finite).
     The corrections work on unknowns scaled by it, so that a coefficient of 1e-5
     and an angle of 10 degrees are treated alike."""
-    norms = jnp.linalg.norm(jacobian, axis=-2)
+    return scale_of_norms(jnp.linalg.norm(jacobian, axis=-2))
+
+
+def scale_of_norms(norms):
+    """`column_scale` from the column norms (of a Jacobian in flight blocks, say)."""
     usable = jnp.isfinite(norms) & (norms > 0)
     return jnp.where(usable, 1.0 / jnp.where(usable, norms, 1.0), 1.0)

@@ -137,7 +137,7 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
                       for a in (blocks.split_local(jacobian) if local else blocks.split(jacobian)))
             ns, no = column_norms(js, (0, 1)), column_norms(jo, (1,))
             js, jo = js / ns, jo / no[:, None, :]
-            scale = blocks.scatter(ns, no, p)
+            scale = blocks.scatter(ns, no)
             inverse, vt, null = _blocks.inverse_and_null_space(blocks, js, jo)
             keep, u = ~null, None
             rows_used = (np.any(js != 0, axis=-1) | np.any(jo != 0, axis=-1)).ravel()
