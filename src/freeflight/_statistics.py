@@ -177,8 +177,9 @@ def statistics(residuals, jacobian, n_observations, *, scaled: bool = True, layo
                     jacobian = np.where(np.isfinite(jacobian), jacobian, 0.0)
                     u, singular, _ = np.linalg.svd(jacobian / scale[..., None, :], full_matrices=False)
                     u = u * (singular > RANK_TOLERANCE * singular[..., :1])[..., None, :]
-                basis = (u * keep[..., None, :] if u.shape[-1] == keep.shape[-1] else u).reshape(
-                    shape + (u.shape[-1],))  # the columns' span, orthonormal
+                else:
+                    u = u * keep[..., None, :]
+                basis = u.reshape(shape + (u.shape[-1],))  # the columns' span, orthonormal
                 jn = (jacobian / scale[..., None, :]).reshape(shape + (p,))
 
                 autocovariance, fits = residual_models(r, mask, basis, order)

@@ -178,12 +178,12 @@ def _eq_a2(model, flights, fixed, system=None):
     n = max(len(x) for _, _, x, _, _ in system)
     shared, own, rhs = np.zeros((len(system), n, len(free))), np.zeros((len(system), n, 2)), np.zeros((len(system), n))
     blocks = []
-    for b, (f, flight, x, alpha, columns) in enumerate(system):
+    for b, (_, flight, x, alpha, columns) in enumerate(system):
         known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
         own[b, : len(x)] = np.column_stack([np.ones(len(x)), x - x[0]])
         shared[b, : len(x)] = np.column_stack([columns[c] for c in free]) if free else np.zeros((len(x), 0))
         rhs[b, : len(x)] = alpha - known
-        blocks.append((f, flight, x[0]))
+        blocks.append((flight, x[0]))
     check_finite(shared, own, rhs)  # LAPACK on non-finite input writes to stderr
     if len(system) >= MIN_FLIGHTS:  # block-arrow: each flight's alpha(x1) and K eliminated (freeflight._blocks)
         coefficient_values, local = block_lstsq(shared, own, rhs)
@@ -202,8 +202,8 @@ def _eq_a2(model, flights, fixed, system=None):
     start = dict(values)
     a1, k = local[:, 0], local[:, 1]
     da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
-    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, _, x1 in blocks]))
-    for b, (_, flight, _) in enumerate(blocks):
+    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, x1 in blocks]))
+    for b, (flight, _) in enumerate(blocks):
         start[f"alpha0[{flight.name}]"] = float(state["alpha"][b])
         start[f"dalpha0[{flight.name}]"] = float(state["dalpha"][b])
     return start
