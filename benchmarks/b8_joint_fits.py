@@ -9,7 +9,9 @@ dense solve (`freeflight._blocks.MIN_FLIGHTS` raised out of reach) runs up to 25
 flights; where both run, the largest differences of values and standard errors
 (relative, and in standard errors) are recorded. One row with AR(1) noise (lag-1
 correlation 0.6) shows the colored-residual statistics, which still take the dense
-SVD and REML (not by blocks).
+SVD and REML (not by blocks). `start_s` is the time of the model's data-based start
+candidates alone (part of `blocks_s`): computed on rows of flights, it should grow
+linearly with the flights at a small cost per flight.
 
 Usage: ``python benchmarks/b8_joint_fits.py``
 """
@@ -58,13 +60,17 @@ def one(n: int, mode: str, rho: float) -> dict:
     began = time.perf_counter()
     result = ff.fit("pitch-cubic", data)
     first = time.perf_counter() - began
-    times = []
+    times, starts = [], []
+    model = ff.models.get("pitch-cubic")
     for _ in range(3):
         began = time.perf_counter()
         result = ff.fit("pitch-cubic", data)
         times.append(time.perf_counter() - began)
+        began = time.perf_counter()
+        model.start(model, data, {})  # the data-based start candidates alone (part of the fit's time)
+        starts.append(time.perf_counter() - began)
     return {"flights": n, "solve": mode, "rho": rho, "unknowns": len(result.free), "first_s": first,
-            "compiled_s": statistics.median(times), "iterations": result.iterations, "status": result.status,
+            "compiled_s": statistics.median(times), "start_s": statistics.median(starts), "iterations": result.iterations, "status": result.status,
             "peak_mb": C.peak_rss_mb(), "ar_order": result.residual_model["alpha"][0],
             "values": {k: result.parameters[k].value for k in result.free},
             "stderr": {k: result.parameters[k].stderr for k in result.free}}
@@ -87,7 +93,7 @@ def main():
     for n in BLOCK_SIZES:
         b, d = runs[("blocks", n)], runs.get(("dense", n))
         row = {"flights": n, "unknowns": b["unknowns"], "blocks_s": b["compiled_s"], "blocks_mb": b["peak_mb"],
-               "iterations": b["iterations"], "dense_s": d["compiled_s"] if d else None,
+               "iterations": b["iterations"], "start_s": b["start_s"], "dense_s": d["compiled_s"] if d else None,
                "dense_mb": d["peak_mb"] if d else None, "value_rel": None, "value_in_se": None, "stderr_rel": None}
         if d:
             names = list(b["values"])
@@ -97,7 +103,7 @@ def main():
         rows.append(row)
     base = runs[("blocks", 64)]["compiled_s"]
     ratio = {n: runs[("blocks", n)]["compiled_s"] / base for n in BLOCK_SIZES}
-    print(C.table(rows, ["flights", "unknowns", "iterations", "blocks_s", "dense_s", "blocks_mb", "dense_mb",
+    print(C.table(rows, ["flights", "unknowns", "iterations", "blocks_s", "start_s", "dense_s", "blocks_mb", "dense_mb",
                          "value_rel", "value_in_se", "stderr_rel"], "B8: joint fits (compiled call)"))
     print("time relative to 64 flights (blocks):", {n: round(r, 2) for n, r in ratio.items()})
     print(f"AR(1) 0.6 noise, {COLORED} flights: {colored['compiled_s']:.2f} s (AR order {colored['ar_order']}; "

@@ -251,23 +251,23 @@ def poor_fit(result: FitResult) -> str | None:
     measured = np.abs(values)
     x = np.asarray(problem.data.x)
     names = list(result.flights.names)
-    rms = lambda r: float(np.sqrt(np.mean(r**2))) if r.size else 0.0  # noqa: E731
     for k, channel in enumerate(result.model.channel_names):
-        exact = policy.EXACT_SHARE * float(np.max(measured[..., k][mask[..., k]], initial=0.0))
-        own = [rms(residuals[i, :, k][mask[i, :, k]]) for i in range(len(names))]
-        spread = [_noise.scatter(x[i][mask[i, :, k]], values[i, :, k][mask[i, :, k]])
-                  for i in range(len(names))]
-        usable = [i for i, s in enumerate(spread) if np.isfinite(s)]
-        if usable:
-            level = rms(np.concatenate([residuals[i, :, k][mask[i, :, k]] for i in usable]))
-            bound = float(np.sqrt(np.mean([spread[i] ** 2 for i in usable])))
+        used = mask[..., k]
+        exact = policy.EXACT_SHARE * float(np.max(measured[..., k][used], initial=0.0))
+        squares = np.where(used, residuals[..., k], 0.0) ** 2
+        own = np.sqrt(squares.sum(axis=1) / np.maximum(used.sum(axis=1), 1))
+        spread = _scatters(x, values[..., k], used)
+        usable = np.isfinite(spread)
+        if usable.any():
+            level = float(np.sqrt(squares[usable].sum() / used[usable].sum()))
+            bound = float(np.sqrt(np.mean(spread[usable] ** 2)))
             if level > max(limit * bound, exact):
-                worst = max(usable, key=lambda i: own[i] / max(spread[i], 1e-300))
-                most = f"; most in {names[worst]}" if len(usable) > 1 else ""
+                worst = int(np.argmax(np.where(usable, own / np.maximum(spread, 1e-300), -np.inf)))
+                most = f"; most in {names[worst]}" if usable.sum() > 1 else ""
                 return (f"the {channel} residuals (RMS {level:.3g}) are {level / bound:.2g} times the data's own "
                         f"scatter about local cubics ({bound:.3g}{most})")
         if len(names) >= 3:
-            ratio = [value / max(float(np.median(own[:i] + own[i + 1:])), 1e-300) for i, value in enumerate(own)]
+            ratio = own / np.maximum(_median_of_others(own), 1e-300)
             i = int(np.argmax(ratio))
             if ratio[i] > limit and own[i] > exact:
                 return (f"the {channel} residuals of {names[i]} (RMS {own[i]:.3g}) are {ratio[i]:.2g} times the median "
@@ -319,6 +319,29 @@ def _continued(first: FitResult, refit: FitResult, why: str, **fields) -> FitRes
                                steps=first.steps + refit.steps, warnings=(*first.notes, *refit.warnings),
                                notes=first.notes, refits=(*first.refits, (len(first.log), why)) if len(refit.log) > 1
                                else first.refits, **fields)
+
+
+def _scatters(x, values, used) -> np.ndarray:
+    """`freeflight._noise.scatter` of every flight's rows ``(F, S)`` where `used`,
+    computed once per set of measured stations (`_noise.scatter_rows`)."""
+    spread = np.full(len(values), np.nan)
+    groups: dict = {}
+    for i in range(len(values)):
+        groups.setdefault(x[i][used[i]].tobytes(), []).append(i)
+    for members in groups.values():
+        keep = used[members[0]]
+        spread[members] = _noise.scatter_rows(x[members[0]][keep], values[members][:, keep])
+    return spread
+
+
+def _median_of_others(values) -> np.ndarray:
+    """For each of `values` ``(F,)``, F >= 2, the median of the others."""
+    order = np.argsort(values)
+    ranked, rank = values[order], np.empty(len(values), int)
+    rank[order] = np.arange(len(values))
+    m = len(values) - 1  # values left when one is taken out; the k-th of them:
+    kth = lambda k: ranked[np.where(k < rank, k, k + 1)]  # noqa: E731
+    return 0.5 * (kth((m - 1) // 2) + kth(m // 2))
 
 
 def _noted(result: FitResult, note: str) -> FitResult:

@@ -248,14 +248,20 @@ def scatter(x, values, window: int = 7, degree: int = 3) -> float:
     several times it on sparse range data). NaN with fewer than `window` stations."""
     x, values = np.asarray(x, dtype=float), np.asarray(values, dtype=float)
     keep = np.isfinite(values) & np.isfinite(x)
-    x, values = x[keep], values[keep]
-    if values.size < window:
-        return math.nan
-    runs = np.lib.stride_tricks.sliding_window_view(np.arange(values.size), window)
+    return float(scatter_rows(x[keep], values[keep][None], window, degree)[0])
+
+
+def scatter_rows(x, rows, window: int = 7, degree: int = 3) -> np.ndarray:
+    """`scatter` of rows ``(B, S)`` of flights measured at the same stations `x`
+    ``(S,)``, every value finite: ``(B,)``. The windows' polynomial bases depend on
+    `x` alone, so they are factored once for all rows."""
+    x, rows = np.asarray(x, dtype=float), np.asarray(rows, dtype=float)
+    if x.size < window:
+        return np.full(len(rows), math.nan)
+    runs = np.lib.stride_tricks.sliding_window_view(np.arange(x.size), window)
     t = x[runs] - x[runs].mean(axis=1, keepdims=True)
     t = t / np.maximum(np.ptp(t, axis=1, keepdims=True), 1e-300)
-    basis = t[..., None] ** np.arange(degree + 1)  # (windows, window, degree + 1)
-    y = values[runs][..., None]
-    q, _ = np.linalg.qr(basis)
-    r = y - q @ (np.swapaxes(q, 1, 2) @ y)
-    return float(np.sqrt(np.mean(np.sum(r[..., 0] ** 2, axis=1) / (window - degree - 1))))
+    q, _ = np.linalg.qr(t[..., None] ** np.arange(degree + 1))  # (windows, window, degree + 1)
+    y = rows[:, runs]  # (B, windows, window)
+    r = y - np.einsum("wsk,wtk,bwt->bws", q, q, y)
+    return np.sqrt(np.mean(np.sum(r**2, axis=2) / (window - degree - 1), axis=1))

@@ -79,9 +79,14 @@ class Layout:
         full = jnp.concatenate([jnp.asarray(free_values), jnp.asarray(fixed_values)])
         return full[self.coefficient_slots], full[self.initial_slots]
 
-    def names_of_flight(self, flight: str) -> tuple[str, ...]:
-        """The free names that belong to `flight` alone (its own unknowns)."""
-        return tuple(n for n in self.free if self.flight[n] == flight)
+    def free_by_flight(self) -> dict[str, tuple[str, ...]]:
+        """``{flight: its own free names}`` for the flights that have any, in one
+        pass over the names (per-flight look-ups would scan them once per flight)."""
+        owned: dict[str, list[str]] = {}
+        for name in self.free:
+            if self.flight[name] is not None:
+                owned.setdefault(self.flight[name], []).append(name)
+        return {flight: tuple(names) for flight, names in owned.items()}
 
     def name_used(self, base: str, flight: str) -> str:
         """The resolved name that `flight` uses for `base` (``C3`` or ``C3[flight]``)."""

@@ -155,8 +155,9 @@ class Problem:
 
     def _check_counts(self):
         counts = np.asarray(self.data.mask).sum(axis=(1, 2))
+        owned = self.layout.free_by_flight()
         for i, flight in enumerate(self.flights):
-            own = self.layout.names_of_flight(flight.name)
+            own = owned.get(flight.name, ())
             if counts[i] < len(own):
                 raise DataError(
                     f"flight {flight.name!r}: {int(counts[i])} measured values for {len(own)} unknowns of its "

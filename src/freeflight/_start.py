@@ -120,12 +120,11 @@ def check_finite(*arrays) -> None:
 def default_start(model, flights, fixed):
     """Observed states from the first stations (extrapolated to x = 0), others 0."""
     start = {}
-    for flight in flights:
-        for channel, state in (model.channels.items() if hasattr(model.channels, "items") else ()):
-            if channel in flight.columns:
-                x, values = measured(flight, channel)
-                if len(x):
-                    start[f"{state}0[{flight.name}]"] = extrapolate_to_origin(x, values)
+    for channel, state in (model.channels.items() if hasattr(model.channels, "items") else ()):
+        present = [flight for flight in flights if channel in flight.columns]
+        for x, rows, indices in common_stations(present, channel):
+            for name, value in zip((present[i].name for i in indices), np.atleast_1d(extrapolate_to_origin(x, rows))):
+                start[f"{state}0[{name}]"] = float(value)
     return start
 
 
@@ -179,6 +178,29 @@ def carry_back(model, coefficients: dict, state: dict, x_from, steps: int = CARR
     return {s: float(v) if v.ndim == 0 else v for s, v in zip(model.states, y)}
 
 
+def common_stations(flights, channel, minimum: int = 1):
+    """The flights grouped by their measured stations of `channel`, so that a
+    heuristic runs once per group on rows of data, not once per flight:
+    ``[(x (S,), rows (B, S), indices (B,))]``, with the flights' indices in
+    `flights`, groups in the order of their first flight. Flights with fewer than
+    `minimum` measured values are left out. A range programme whose shots share
+    their stations is one group; flights with their own stations or gaps form
+    groups of their own."""
+    groups: dict = {}
+    for i, flight in enumerate(flights):
+        x, values = measured(flight, channel)
+        if len(x) >= minimum:
+            groups.setdefault(x.tobytes(), (x, [], []))
+            groups[x.tobytes()][1].append(values)
+            groups[x.tobytes()][2].append(i)
+    return [(x, np.array(rows, dtype=float), np.array(indices)) for x, rows, indices in groups.values()]
+
+
+#: Rows of data whose grid of squared errors (rows x frequencies x dampings) is held
+#: at once by the oscillation search (64 x 400 x 41 floats: 8 MB an array).
+GRID_ROWS = 64
+
+
 def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
     """Damped oscillations fitted by search, common to all flights and per flight.
 
@@ -187,51 +209,72 @@ def oscillation_estimate(flights, channel, *, frequencies=400, dampings=41):
     sparse, unevenly spaced stations where a spectrum would not. Returns ``{"shared":
     (omega, sigma, {flight: (a, b)}), "flights": {flight: (omega, sigma, a, b)}}`` at
     the grid points of least squared error (refined once), or None when there is
-    too little data.
+    too little data (flights with fewer than 4 measured values are left out).
 
     400 frequencies put ~35 grid points within the frequency change that slips one
     cycle over the span; the refinement resolves a 20th of a grid step. Measured on
     the Gemini flights: the same frequencies as 1,500 to 2e-4 relative, 10x faster.
+    Flights at common stations are searched together (`common_stations`, in blocks
+    of `GRID_ROWS`), so many flights cost no per-flight host loop.
     """
-    data = [(f.name, *measured(f, channel)) for f in flights]
-    data = [d for d in data if len(d[1]) >= 4]
-    if not data:
+    groups = common_stations(flights, channel, minimum=4)
+    if not groups:
         return None
-    span = max(x[-1] for _, x, _ in data)
-    spacing = min(np.median(np.diff(x)) for _, x, _ in data)
+    span = max(x[-1] for x, _, _ in groups)
+    spacing = min(np.median(np.diff(x)) for x, _, _ in groups)
     omegas = np.linspace(np.pi / span, np.pi / spacing, frequencies)
     sigmas = np.linspace(-2.0, 2.0, dampings) / span
-    errors = [_sinusoid_error(x, y, omegas, sigmas)[0] for _, x, y in data]
-    shared = _refine(data, omegas, sigmas, sum(errors))
-    amplitudes = {name: _amplitude(x, y, *shared) for name, x, y in data}
-    per_flight = {}
-    for (name, x, y), error in zip(data, errors):
-        omega, sigma = _refine([(name, x, y)], omegas, sigmas, error)
-        per_flight[name] = (omega, sigma, *_amplitude(x, y, omega, sigma))
-    return {"shared": (*shared, amplitudes), "flights": per_flight}
-
-
-def _refine(data, omegas, sigmas, error):
-    i, j = np.unravel_index(np.argmin(error), error.shape)
-    omega, sigma = omegas[i], sigmas[j]
+    step = np.linspace(-1.0, 1.0, 41)
     d_omega, d_sigma = omegas[1] - omegas[0], sigmas[1] - sigmas[0]
-    fine_omegas = np.linspace(omega - d_omega, omega + d_omega, 41)
-    fine_sigmas = np.linspace(sigma - d_sigma, sigma + d_sigma, 41)
-    fine = sum(_sinusoid_error(x, y, fine_omegas, fine_sigmas)[0] for _, x, y in data)
+    total, best = 0.0, []
+    for x, rows, _ in groups:
+        for start in range(0, len(rows), GRID_ROWS):
+            chunk = rows[start: start + GRID_ROWS]
+            error = np.sum(chunk**2, axis=1)[:, None, None] - _grid_gain(x, chunk, omegas, sigmas)
+            total = total + error.sum(axis=0)
+            best.append(np.argmin(error.reshape(len(chunk), -1), axis=1))
+    i, j = np.unravel_index(np.argmin(total), total.shape)
+    fine_omegas, fine_sigmas = omegas[i] + step * d_omega, sigmas[j] + step * d_sigma
+    fine = sum(np.sum(rows**2) - _grid_gain(x, rows, fine_omegas, fine_sigmas).sum(axis=0) for x, rows, _ in groups)
     i, j = np.unravel_index(np.argmin(fine), fine.shape)
-    return float(fine_omegas[i]), float(fine_sigmas[j])
+    shared = float(fine_omegas[i]), float(fine_sigmas[j])
+    best, offset = np.concatenate(best), 0
+    amplitudes, per_flight = {}, {}
+    for x, rows, indices in groups:
+        index, offset = best[offset: offset + len(rows)], offset + len(rows)
+        own_omegas = omegas[index // dampings][:, None] + step * d_omega  # (B, 41)
+        own_sigmas = sigmas[index % dampings][:, None] + step * d_sigma
+        error, _, _ = _sinusoid_rows(x, rows, own_omegas, own_sigmas)
+        k = np.argmin(error.reshape(len(rows), -1), axis=1)
+        r = np.arange(len(rows))
+        omega, sigma = own_omegas[r, k // len(step)], own_sigmas[r, k % len(step)]
+        _, a, b = _sinusoid_rows(x, rows, omega[:, None], sigma[:, None])
+        _, a_shared, b_shared = _sinusoid_rows(x, rows, np.full((len(rows), 1), shared[0]),
+                                               np.full((len(rows), 1), shared[1]))
+        for n, f in enumerate(indices):
+            name = flights[f].name
+            amplitudes[name] = float(a_shared[n, 0, 0]), float(b_shared[n, 0, 0])
+            per_flight[name] = (float(omega[n]), float(sigma[n]), float(a[n, 0, 0]), float(b[n, 0, 0]))
+    order = [f.name for f in flights if f.name in per_flight]
+    return {"shared": (*shared, {n: amplitudes[n] for n in order}), "flights": {n: per_flight[n] for n in order}}
 
 
-def _amplitude(x, y, omega, sigma):
-    _, a, b = _sinusoid_error(x, y, np.array([omega]), np.array([sigma]))
-    return float(a[0, 0]), float(b[0, 0])
-
-
-def _sinusoid_error(x, y, omegas, sigmas):
-    """Squared error and amplitudes of the best (a, b) at every (omega, sigma) of a
-    grid ``(W,) x (D,)``, each ``(W, D)`` (`_sinusoid_rows` of one row)."""
-    error, a, b = _sinusoid_rows(np.asarray(x, float), np.asarray(y, float)[None], omegas[None], sigmas[None])
-    return error[0], a[0], b[0]
+def _grid_gain(x, rows, omegas, sigmas):
+    """What the best (a, b) of ``exp(-sigma x) (a cos(omega x) + b sin(omega x))``
+    takes off the sum of squares of each of rows ``(B, n)`` at every point of one grid
+    ``(W,) x (D,)`` shared by the rows: ``(B, W, D)``. On a shared grid only the
+    projections of the data depend on the row: the gain is ``[cy sy] M^-1 [cy sy]^T``
+    with the 2 x 2 matrix M of a grid point computed once for every row."""
+    envelope = np.exp(-np.outer(sigmas, x))  # (D, n)
+    phase = np.outer(omegas, x)  # (W, n)
+    cos, sin = np.cos(phase), np.sin(phase)
+    squared = (envelope**2).T
+    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared  # (W, D)
+    det = cc * ss - cs**2
+    det = np.where(np.abs(det) > 1e-300, det, np.inf)
+    weighted = (rows.T[:, :, None] * envelope.T[:, None, :]).reshape(len(x), -1)  # (n, B D)
+    cy, sy = ((trig @ weighted).reshape(len(omegas), len(rows), -1).swapaxes(0, 1) for trig in (cos, sin))
+    return (ss / det) * cy**2 - (2 * cs / det) * cy * sy + (cc / det) * sy**2  # (B, W, D)
 
 
 def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
@@ -241,26 +284,14 @@ def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
     A coarser grid than `oscillation_estimate`'s (200 x 21, refined once on 21 x 21:
     still ~17 frequencies within a one-cycle slip over the span; this is a start for
     the corrections of one flight among thousands, where the host's time per flight
-    counts). On the shared coarse grid only the projections of the data depend on the
-    row: the best (a, b) at a grid point gains ``[cy sy] M^-1 [cy sy]^T`` over the sum
-    of squares, with the 2 x 2 matrix M of the grid point computed once for every row.
-    Measured: 0.1 ms per flight (0.5 ms on the single fit's grid with per-row normal
+    counts), searched by `_grid_gain` on the coarse grid. Measured: 0.1 ms per flight (0.5 ms on the single fit's grid with per-row normal
     equations).
     """
     x, rows = np.asarray(x, dtype=float), np.asarray(rows, dtype=float)
     span, spacing = x[-1], np.median(np.diff(x))
     omegas = np.linspace(np.pi / span, np.pi / spacing, frequencies)
     sigmas = np.linspace(-2.0, 2.0, dampings) / span
-    envelope = np.exp(-np.outer(sigmas, x))  # (D, n)
-    phase = np.outer(omegas, x)  # (W, n)
-    cos, sin = np.cos(phase), np.sin(phase)
-    squared = (envelope**2).T
-    cc, ss, cs = (cos * cos) @ squared, (sin * sin) @ squared, (cos * sin) @ squared  # (W, D)
-    det = cc * ss - cs**2
-    det = np.where(np.abs(det) > 1e-300, det, np.inf)
-    weighted = np.swapaxes(rows[:, None, :] * envelope, 1, 2)  # (B, n, D)
-    cy, sy = cos @ weighted, sin @ weighted  # (B, W, D)
-    gain = (ss / det) * cy**2 - (2 * cs / det) * cy * sy + (cc / det) * sy**2
+    gain = _grid_gain(x, rows, omegas, sigmas)
     index = np.argmax(gain.reshape(len(rows), -1), axis=1)
     best_omega, best_sigma = omegas[index // dampings], sigmas[index % dampings]
     step = np.linspace(-1.0, 1.0, fine)

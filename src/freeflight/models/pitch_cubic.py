@@ -26,13 +26,14 @@ A2 candidates of many single-flight fits at once.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
 
 from .._blocks import MIN_FLIGHTS, lstsq as block_lstsq
 from .._model import Example, Model
-from .._start import (carry_back, check_finite, cumulative, damped_sinusoids, fair, measured,
+from .._start import (carry_back, check_finite, common_stations, cumulative, damped_sinusoids, fair,
                       oscillation_estimate)
 
 
@@ -83,16 +84,18 @@ def pitch_cubic_start(model, flights, fixed):
 
     Returns the full solution (C1..C4 from the integrals) and the linear one (C2 = C4
     = 0, as the paper's Appendix recommends when the nonlinearities are modest); the
-    fitter starts from whichever simulates closer to the data.
+    fitter starts from whichever simulates closer to the data. Every candidate is
+    computed on rows of flights that share their stations (`_a2_system`), so that a
+    joint fit of many flights has no per-flight host loop.
     """
-    system = functools.cache(lambda: _a2_system(flights))  # the integrals serve both variants
+    system = functools.cache(lambda: _a2_system(flights))  # the integrals serve every candidate
     makers = [lambda: _eq_a2(model, flights, fixed, system())]
     if not {"C2", "C4"} <= set(fixed):
         makers.append(lambda: _eq_a2(model, flights, {**fixed, "C2": 0.0, "C4": 0.0}, system()))
     estimate = oscillation_estimate(flights, "alpha")
     if estimate is not None:
         makers.append(lambda: _linear_oscillation(estimate["shared"], fixed))
-        makers.append(lambda: _quasi_linear(model, estimate["flights"], fixed, flights))
+        makers.append(lambda: _quasi_linear(model, estimate["flights"], fixed, flights, system()))
     candidates = []
     for make in makers:  # one heuristic failing must not take the others with it
         try:
@@ -112,22 +115,20 @@ def _linear_oscillation(shared, fixed):
     return start
 
 
-def _quasi_linear(model, per_flight, fixed, flights):
+def _quasi_linear(model, per_flight, fixed, flights, system=None):
     """Eq. 2 coefficients from the per-flight frequency and damping at different
     amplitudes (the quasi-linear method the paper cites): for alpha ~ A cos(omega x),
     omega^2 = C3 + (3/4) C4 A^2 and the amplitude decays at (C1 + C2 A^2 / 4) / 2.
     Needs flights of different amplitudes for the cubic terms; otherwise linear."""
-    rows = []
-    for flight in flights:
-        if flight.name not in per_flight:
-            continue
-        omega, sigma, a, b = per_flight[flight.name]
-        x, _ = measured(flight, "alpha")
-        amplitude = np.hypot(a, b) * np.exp(-sigma * x.mean())  # mid-flight amplitude
-        rows.append((omega**2 + sigma**2, 2 * sigma, amplitude**2, flight.name, omega, sigma, a, b))
-    if not rows:
+    system = _a2_system(flights) if system is None else system
+    rows = np.array([k for k, name in enumerate(system.names) if name in per_flight], dtype=int)
+    if not len(rows):
         return {}
-    frequency2, damping, amplitude2 = (np.array([r[i] for r in rows]) for i in range(3))
+    system = system.take(rows)
+    omega, sigma, a, b = np.array([per_flight[name] for name in system.names]).T
+    middle = np.sum(system.x * system.mask, axis=1) / np.sum(system.mask, axis=1)
+    amplitude2 = (np.hypot(a, b) * np.exp(-sigma * middle)) ** 2  # mid-flight amplitude
+    frequency2, damping = omega**2 + sigma**2, 2 * sigma
     spread = amplitude2.max() > 1.5 * amplitude2.min() and len(rows) >= 2
     values = {}
     for linear, cubic, weight, target in (("C3", "C4", 0.75, frequency2), ("C1", "C2", 0.25, damping)):
@@ -144,57 +145,79 @@ def _quasi_linear(model, per_flight, fixed, flights):
     # period and a half only, where the integrals of the faired data are still
     # accurate (only alpha(x1) and K remain unknown), carried back to x = 0.
     coefficients = {c: float(values.get(c, fixed.get(c, 0.0))) for c in ("C1", "C2", "C3", "C4")}
-    early = []
-    for flight, row in zip([f for f in flights if f.name in per_flight], rows):
-        x = flight.x
-        window = x <= x[0] + 3 * np.pi / row[4]
-        early.append(flight.select(window) if window.sum() >= 4 else flight)
-    start = _eq_a2(model, early, coefficients)
+    early = system.mask & (system.x <= system.x[:, :1] + 3 * np.pi / omega[:, None])
+    early = np.where(early.sum(axis=1, keepdims=True) >= 4, early, system.mask)
+    start = _eq_a2(model, flights, coefficients, system, window=early)
     if not start:
         return {}
     return {k: v for k, v in start.items() if k not in fixed}
 
 
-def _a2_system(flights):
-    """``[(f, flight, x, alpha, columns)]``: the measured angles and Eq. A2 integral
-    columns (`a2_columns`) of every flight `f` with at least 3 measured angles."""
-    system = []
-    for f, flight in enumerate(flights):
-        x, alpha = measured(flight, "alpha")
-        if len(x) >= 3:
-            system.append((f, flight, x, alpha, {c: v[0] for c, v in a2_columns(x, alpha[None]).items()}))
-    return system
+@dataclasses.dataclass(frozen=True)
+class _A2System:
+    """The measured angles and Eq. A2 integral columns (`a2_columns`) of the flights
+    with at least 3 measured angles, as rows: `names` ``(F,)``; `x`, `alpha`, `mask`
+    ``(F, n)`` (each flight's measured stations first, zeros after); `columns`
+    ``{C1..C4: (F, n)}``."""
+
+    names: tuple
+    x: np.ndarray
+    alpha: np.ndarray
+    mask: np.ndarray
+    columns: dict
+
+    def take(self, rows) -> "_A2System":
+        return _A2System(tuple(self.names[r] for r in rows), self.x[rows], self.alpha[rows], self.mask[rows],
+                         {c: v[rows] for c, v in self.columns.items()})
 
 
-def _eq_a2(model, flights, fixed, system=None):
+def _a2_system(flights) -> _A2System:
+    """`_A2System` of `flights`, the integrals computed once per set of common stations."""
+    groups = common_stations(flights, "alpha", minimum=3)
+    if not groups:
+        return _A2System((), np.zeros((0, 0)), np.zeros((0, 0)), np.zeros((0, 0), bool), {})
+    n = max(len(x) for x, _, _ in groups)
+    indices = np.concatenate([i for _, _, i in groups])
+    order = np.argsort(indices)
+
+    def stack(per_group):  # every group's rows padded to n stations, in the flights' order
+        return np.concatenate([np.pad(rows, ((0, 0), (0, n - rows.shape[1]))) for rows in per_group])[order]
+
+    integrals = [a2_columns(x, rows) for x, rows, _ in groups]
+    return _A2System(names=tuple(flights[i].name for i in indices[order]),
+                     x=stack([np.broadcast_to(x, rows.shape) for x, rows, _ in groups]),
+                     alpha=stack([rows for _, rows, _ in groups]),
+                     mask=stack([np.ones(rows.shape, bool) for _, rows, _ in groups]),
+                     columns={c: stack([i[c] for i in integrals]) for c in ("C1", "C2", "C3", "C4")})
+
+
+def _eq_a2(model, flights, fixed, system=None, window=None):
     """Eq. A2's linear least squares: C1..C4 not in `fixed` shared by `flights`, with
     per-flight alpha(x1) and K, carried back to x = 0 (`system`: `_a2_system` of
-    `flights`, if already computed)."""
+    `flights`, if already computed; `window` ``(F, n)``: the rows of `system` to use,
+    default all measured ones)."""
     coefficients = ("C1", "C2", "C3", "C4")
     free = [c for c in coefficients if c not in fixed]
     system = _a2_system(flights) if system is None else system
-    if not system:
+    if not system.names:
         return {}
-    n = max(len(x) for _, _, x, _, _ in system)
-    shared, own, rhs = np.zeros((len(system), n, len(free))), np.zeros((len(system), n, 2)), np.zeros((len(system), n))
-    blocks = []
-    for b, (_, flight, x, alpha, columns) in enumerate(system):
-        known = sum((fixed[c] * columns[c] for c in coefficients if c in fixed), np.zeros(len(x)))
-        own[b, : len(x)] = np.column_stack([np.ones(len(x)), x - x[0]])
-        shared[b, : len(x)] = np.column_stack([columns[c] for c in free]) if free else np.zeros((len(x), 0))
-        rhs[b, : len(x)] = alpha - known
-        blocks.append((flight, x[0]))
+    use = system.mask if window is None else window
+    x1 = system.x[:, 0]
+    known = sum((fixed[c] * system.columns[c] for c in coefficients if c in fixed), np.zeros(system.x.shape))
+    own = np.stack([use * 1.0, use * (system.x - x1[:, None])], axis=2)
+    shared = np.stack([use * system.columns[c] for c in free], axis=2) if free else np.zeros(own.shape[:2] + (0,))
+    rhs = use * (system.alpha - known)
     check_finite(shared, own, rhs)  # LAPACK on non-finite input writes to stderr
-    if len(system) >= MIN_FLIGHTS:  # block-arrow: each flight's alpha(x1) and K eliminated (freeflight._blocks)
+    f, n = rhs.shape
+    if f >= MIN_FLIGHTS:  # block-arrow: each flight's alpha(x1) and K eliminated (freeflight._blocks)
         coefficient_values, local = block_lstsq(shared, own, rhs)
     else:
-        design = np.zeros((len(system), n, 2 * len(system) + len(free)))
-        for b in range(len(system)):
+        design = np.zeros((f, n, 2 * f + len(free)))
+        for b in range(f):
             design[b, :, 2 * b: 2 * b + 2] = own[b]
-        design[:, :, 2 * len(system):] = shared
-        design = design.reshape(len(system) * n, -1)
-        solution, *_ = np.linalg.lstsq(design, rhs.ravel(), rcond=None)
-        local, coefficient_values = solution[: 2 * len(system)].reshape(-1, 2), solution[2 * len(system):]
+        design[:, :, 2 * f:] = shared
+        solution, *_ = np.linalg.lstsq(design.reshape(f * n, -1), rhs.ravel(), rcond=None)
+        local, coefficient_values = solution[: 2 * f].reshape(-1, 2), solution[2 * f:]
     values = {c: fixed.get(c, 0.0) for c in coefficients}
     values.update(zip(free, coefficient_values))
     if not values["C3"] > 0:  # not oscillatory: no useful estimate
@@ -202,10 +225,9 @@ def _eq_a2(model, flights, fixed, system=None):
     start = dict(values)
     a1, k = local[:, 0], local[:, 1]
     da1 = k - values["C1"] * a1 - values["C2"] * a1**3 / 3
-    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, np.array([x1 for _, x1 in blocks]))
-    for b, (flight, _) in enumerate(blocks):
-        start[f"alpha0[{flight.name}]"] = float(state["alpha"][b])
-        start[f"dalpha0[{flight.name}]"] = float(state["dalpha"][b])
+    state = carry_back(model, values, {"alpha": a1, "dalpha": da1}, x1)
+    for name, alpha0, dalpha0 in zip(system.names, state["alpha"], state["dalpha"]):
+        start[f"alpha0[{name}]"], start[f"dalpha0[{name}]"] = float(alpha0), float(dalpha0)
     return start
 
 
