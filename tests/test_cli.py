@@ -9,6 +9,7 @@ import io
 import json
 import os
 import pathlib
+import shlex
 import shutil
 import subprocess
 import sys
@@ -71,6 +72,8 @@ def test_fit_prints_log_and_summary_and_writes_documented_json_and_report(gemini
     assert set(data["correlation"]) == {n for n, p in data["parameters"].items() if not p["fixed"]}
     assert data["correlation"]["C3"]["C3"] == pytest.approx(1.0)
     assert data["history"][-1] == pytest.approx(data["sd"])
+    assert data["provenance"]["command"] == shlex.join(["freeflight", "fit", str(gemini), "--model", "pitch-cubic",
+                                                        "--json", str(out_json), "--report", str(report)])
     # The paper-style log on stderr: a header, then iteration 0..n with sd and corrections.
     log = [line.split() for line in err.splitlines() if line.strip()[:1].isdigit()]
     assert [int(row[0]) for row in log] == list(range(data["iterations"] + 1))

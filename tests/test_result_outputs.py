@@ -4,6 +4,7 @@ in a notebook instead of the record's dump."""
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import shutil
@@ -42,6 +43,10 @@ def test_the_json_carries_fit_statistics_start_and_provenance(result):
     assert source["input_sha256"] == hashlib.sha256(bundled("gemini.csv").read_bytes()).hexdigest()
     assert source["freeflight"] == ff.__version__ and source["jax"] and source["optimistix"]
     assert result.flights[:2].sha256 == result.flights.sha256  # derived flights keep it
+    created = datetime.datetime.fromisoformat(source["created"])
+    assert created.utcoffset() == datetime.timedelta(0)
+    assert abs((datetime.datetime.now(datetime.timezone.utc) - created).total_seconds()) < 600
+    assert "command" not in source  # only the command line knows one
 
 
 def test_notebooks_show_the_summary_not_the_record(result):

@@ -225,10 +225,16 @@ def to_json(payload: dict, path=None, *, indent: int | None = 2, overwrite: bool
 
 def provenance(flights=None) -> dict:
     """Where a result came from, for its JSON: the input file and the SHA-256 of its
-    bytes as read (None when the flights were not read from a file), and the
-    versions of freeflight and of the libraries that computed it."""
+    bytes as read (None when the flights were not read from a file), the versions of
+    freeflight and of the libraries that computed it, and when the JSON was made
+    (``created``, UTC, ISO 8601 to the second). The command line adds the command
+    (``command``); a Python caller's options are in the result itself (the fixed
+    values, the per-flight names, the solver, the noise model)."""
+    import datetime
+
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     return {"input": getattr(flights, "source", None), "input_sha256": getattr(flights, "sha256", None),
-            **_versions()}
+            **_versions(), "created": created}
 
 
 @functools.cache

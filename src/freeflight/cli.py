@@ -177,6 +177,7 @@ def _write_json(subject, args, table=None, intervals=None) -> None:
     from ._io import dumps, write_text
 
     payload = {**subject.to_dict(), "length_unit": args.length_unit}  # what L stands for in the units
+    payload["provenance"] = {**payload["provenance"], "command": args.command_line}  # the options, as typed
     if table is not None:
         payload["coefficients"] = table.to_dict()
     if intervals is not None:
