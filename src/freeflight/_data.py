@@ -30,6 +30,11 @@ Conventions:
 - `write_flights` writes each float as ``repr(float(v))`` and NaN as an empty cell,
   so reading a written file gives back every value bit for bit.
 
+The *wide layout* (`read_flights(source, layout="wide")`) has one row per station ``x``
+shared by the flights and a column ``NAME[FLIGHT]`` per channel or input of each flight
+(``x, alpha[run575], alpha[run582]``); it is read into the long layout's rows (a
+flight's stations are the rows where any of its columns is given) and checked alike.
+
 Every problem raises `DataError` with a one-line message naming the file, flight,
 row (the 1-based line number, header = line 1; for a DataFrame, the index label)
 and/or column. A DataFrame is checked by `freeflight._frame` with the same rules.
@@ -44,6 +49,7 @@ import io
 import math
 import os
 import pathlib
+import re
 import sys
 import types
 from collections.abc import Callable, Iterable, Mapping
@@ -396,7 +402,7 @@ def _parse_value(cell: str, where: str, *, required: bool = False) -> float:
         if math.isinf(value):
             raise DataError(f"{where}: infinite value {text[:40]!r}")
     if required and math.isnan(value):
-        raise DataError(f"{where}: value is {'empty' if not text else text!r}; x must be given")
+        raise DataError(f"{where}: value is {'empty' if not text else repr(text)}; x must be given")
     return value
 
 
@@ -476,11 +482,17 @@ def _is_dataframe(obj) -> bool:
     return pandas is not None and isinstance(obj, pandas.DataFrame)
 
 
-def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mapping[str, str] | None = None) -> Flights:
-    """Read flights in the long layout from a CSV file or a pandas DataFrame.
+def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mapping[str, str] | None = None,
+                 layout: str = "long") -> Flights:
+    """Read flights from a CSV file or a pandas DataFrame, in the long or the wide layout.
 
-    One row per station: a column naming the flight, a column with the station, and
-    every other column a numeric channel or known input (see the module docstring).
+    Long (the default): one row per station, a column naming the flight, a column
+    with the station, and every other column a numeric channel or known input (see
+    the module docstring). Wide (``layout="wide"``): one row per station `x` shared by
+    the flights, and a column ``NAME[FLIGHT]`` for each channel or input of each
+    flight (``x, alpha[run575], alpha[run582], beta[run575]``; in a DataFrame also a
+    two-level column index ``(NAME, FLIGHT)``); a flight's stations are the rows where
+    any of its columns is given. The same checks and messages as the long layout.
 
     **Arguments:**
 
@@ -491,14 +503,20 @@ def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mappi
       become `Flight.name` and `Flight.x`; every other column keeps its name.
     - `columns`: ``{column in the data: name}`` for the channel and input columns
       whose names are not the model's: ``columns={"AoA": "alpha", "rho": "density"}``.
-      A column it names must exist, and no two may end with one name.
+      A column it names must exist, and no two may end with one name. In the wide
+      layout it renames the NAME part (``{"AoA": "alpha"}`` for ``AoA[run575]``).
+    - `layout`: ``"long"`` or ``"wide"``; `flight` has no role in the wide layout.
 
     **Returns:** the `Flights`, in order of first appearance, with `source` = the path
     (None for a DataFrame).
     """
     flight, x = _roles(flight, x)
+    if layout not in ("long", "wide"):
+        raise DataError(f"read_flights: layout={layout!r}; expected 'long' or 'wide'")
     if columns is not None:
-        return _renamed(read_flights(source, flight=flight, x=x), columns)
+        return _renamed(read_flights(source, flight=flight, x=x, layout=layout), columns)
+    if layout == "wide":
+        return _read_wide(source, x)
     if _is_dataframe(source):
         from ._frame import frame_columns
 
@@ -511,6 +529,84 @@ def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mappi
         raise DataError(f"read_flights: cannot read a {type(path).__name__} path; pass a str or pathlib.Path")
     text, digest = _read_text(path)
     return Flights(_assemble(_parse_csv(text, path, flight, x)), source=path, sha256=digest)
+
+
+_WIDE_NAME = re.compile(r"^(.*)\[(.*)\]$")
+
+
+def _read_wide(source, x: str) -> Flights:
+    """`read_flights` of the wide layout: the table read, then each ``NAME[FLIGHT]``
+    column's given values made rows of the long layout (`_long_of_wide`)."""
+    if _is_dataframe(source):
+        from ._frame import frame_wide
+
+        header, stations, values, labels = frame_wide(source, x)
+        return Flights(_assemble(_long_of_wide("DataFrame", header, stations, values, labels, "index")))
+    if not isinstance(source, (str, os.PathLike)):
+        raise DataError(f"read_flights: cannot read a {type(source).__name__}; pass a path or a pandas DataFrame")
+    path = os.fspath(source)
+    text, digest = _read_text(path)
+    rows, lines, header = [], [], None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    line = 1
+    try:
+        for fields in reader:
+            if fields and header is None:
+                header = [f.strip() for f in fields]
+                if x not in header:
+                    raise DataError(f"{path}: missing required column {x!r} (columns: {', '.join(header)})")
+            elif fields:
+                if len(fields) != len(header):
+                    raise DataError(f"{path}, row {line}: {len(fields)} fields, header has {len(header)}")
+                rows.append([_parse_value(cell, f"{path}, row {line}, column {name!r}", required=name == x)
+                             for name, cell in zip(header, fields)])
+                lines.append(line)
+            line = reader.line_num + 1
+    except csv.Error as exc:
+        raise DataError(f"{path}, row {line}: malformed CSV ({exc})") from None
+    if not rows:
+        raise DataError(f"{path}: no data rows" + (" (header only)" if header else ""))
+    values = np.array(rows, dtype=np.float64)
+    ix = header.index(x)
+    others = [i for i in range(len(header)) if i != ix]
+    table = _long_of_wide(path, [header[i] for i in others], values[:, ix], values[:, others], lines, "rows")
+    return Flights(_assemble(table), source=path, sha256=digest)
+
+
+def _long_of_wide(source, header, stations, values, labels, word) -> _Table:
+    """The long-layout `_Table` of a wide table: `header` the ``NAME[FLIGHT]`` column
+    names, `stations` ``(n,)``, `values` ``(n, len(header))``; a flight's rows are
+    the stations where any of its columns is given."""
+    if not header:
+        raise DataError(f"{source}: no NAME[FLIGHT] columns besides the stations (the wide layout)")
+    pairs = []
+    for i, column in enumerate(header):
+        match = _WIDE_NAME.match(column) if isinstance(column, str) else None
+        if match is None:
+            raise DataError(f"{source}: column {i + 1} name {column!r} is not NAME[FLIGHT] (the wide layout)")
+        name, flight = match.groups()
+        problem = _name_problem(flight)
+        if problem:
+            raise DataError(f"{source}: column {column!r}: {problem}")
+        if (name, flight) in pairs:
+            raise DataError(f"{source}: column {column!r} appears twice in the header")
+        pairs.append((name, flight))
+    names = list(dict.fromkeys(name for name, _ in pairs))
+    for name in names:  # the NAMEs are data-column names of the long layout
+        if not name.isidentifier() or name in _RESERVED:
+            raise DataError(f"{source}: columns {name}[...]: {name!r} is not an identifier other than flight and x")
+    flights, x, rows, row_labels = [], [], [], []
+    for flight in dict.fromkeys(f for _, f in pairs):
+        block = np.full((len(stations), len(names)), np.nan)
+        for k, (name, f) in enumerate(pairs):
+            if f == flight:
+                block[:, names.index(name)] = values[:, k]
+        given = np.flatnonzero(~np.all(np.isnan(block), axis=1))
+        flights += [flight] * given.size
+        x.append(stations[given])
+        rows.append(block[given])
+        row_labels += [labels[g] for g in given]
+    return _Table(source, names, flights, np.concatenate(x), np.concatenate(rows), row_labels, word)
 
 
 def _renamed(flights: Flights, columns) -> Flights:

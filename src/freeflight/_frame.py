@@ -129,3 +129,38 @@ def _cell(cell, where: str, required: bool) -> float:
 def _missing(cell) -> bool:
     """Whether `cell` is a missing scalar to pandas (None, NaN, NA, NaT)."""
     return bool(pd.api.types.is_scalar(cell) and pd.isna(cell))
+
+
+def frame_wide(frame: pd.DataFrame, x: str):
+    """The checked contents of a wide-layout `frame` (`read_flights(layout="wide")`):
+    ``(header, stations, values, labels)``, the ``NAME[FLIGHT]`` names of its data
+    columns (a two-level column index ``(NAME, FLIGHT)`` is written so), the stations
+    ``(n,)``, the data ``(n, len(header))`` and the index labels as messages show them."""
+    if isinstance(frame.columns, pd.MultiIndex):
+        if frame.columns.nlevels != 2:
+            raise DataError(f"{_SOURCE}: a wide layout has a column index of 2 levels (NAME, FLIGHT), "
+                            f"not {frame.columns.nlevels}")
+        header = [n if n == x and f in ("", None) else f"{n}[{f}]" for n, f in frame.columns]
+    else:
+        header = list(frame.columns)
+    if x not in header:
+        raise DataError(f"{_SOURCE}: missing required column {x!r} (columns: {', '.join(map(str, header))})")
+    if frame.shape[0] == 0:
+        raise DataError(f"{_SOURCE}: no data rows")
+    labels = [repr(label) for label in frame.index.tolist()]
+
+    def where(row: int, column) -> str:
+        return f"{_SOURCE}, index {labels[row]}, column {column!r}"
+
+    columns, found = [], []
+    for i, name in enumerate(header):
+        values, first_bad = _numbers(frame.iloc[:, i], name, where, required=name == x)
+        columns.append(values)
+        if first_bad:
+            found.append((first_bad[0], i, first_bad[1]))
+    if found:
+        raise DataError(min(found)[2])  # the first in row order, then column order, as a file reports it
+    ix = header.index(x)
+    others = [i for i in range(len(header)) if i != ix]
+    values = np.stack([columns[i] for i in others], axis=1) if others else np.zeros((len(labels), 0))
+    return [header[i] for i in others], columns[ix], values, labels
