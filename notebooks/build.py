@@ -1,9 +1,11 @@
-"""Write the example notebooks (``python notebooks/build.py``).
+"""Write the example notebooks (``python notebooks/build.py [--execute]``).
 
-The notebooks are generated, not edited by hand, so that they stay plain, reviewable
-and free of stale outputs; they are stored without outputs. Each reproduces one of
-Chapman & Kirk's cases and reads ``FREEFLIGHT_NOTEBOOK_SMALL=1`` to run at a small
-size (the test suite executes them that way, `tests/test_notebooks.py`). Why a
+The notebooks are generated, not edited by hand, so that they stay plain and
+reviewable. ``--execute`` runs each at full size and stores its outputs (figures and
+tables visible on the repository page); the committed notebooks are stored so.
+Each reproduces one of Chapman & Kirk's cases and reads ``FREEFLIGHT_NOTEBOOK_SMALL=1``
+to run at a small size (the test suite executes them that way and checks that the
+committed cells are what this file writes, `tests/test_notebooks.py`). Why a
 generator and not jupytext pairing: `notebooks/README.md`.
 """
 
@@ -585,8 +587,9 @@ NOTEBOOKS = {
 }
 
 
-def build(folder: pathlib.Path = HERE) -> list[pathlib.Path]:
-    """Write every notebook into `folder` and return their paths."""
+def build(folder: pathlib.Path = HERE, *, execute: bool = False) -> list[pathlib.Path]:
+    """Write every notebook into `folder` and return their paths; with `execute`, each
+    is run at full size first (20 minutes at most) and stored with its outputs."""
     written = []
     for name, cells in NOTEBOOKS.items():
         notebook = new_notebook(cells=cells, metadata={
@@ -595,6 +598,14 @@ def build(folder: pathlib.Path = HERE) -> list[pathlib.Path]:
         })
         for index, cell in enumerate(notebook.cells):
             cell.id = f"{name[:2]}-{index:02d}"  # stable ids: rebuilding changes nothing
+        if execute:  # in a scratch folder: what a notebook writes is not kept
+            import tempfile
+
+            import nbclient
+
+            with tempfile.TemporaryDirectory() as scratch:
+                nbclient.NotebookClient(notebook, timeout=1200, kernel_name="python3",
+                                        resources={"metadata": {"path": scratch}}).execute()
         nbformat.validate(notebook)
         path = folder / name
         nbformat.write(notebook, path)
@@ -602,6 +613,13 @@ def build(folder: pathlib.Path = HERE) -> list[pathlib.Path]:
     return written
 
 
+def cells_of(notebook) -> list[tuple[str, str, str]]:
+    """``(id, type, source)`` of every cell: what `build` writes, outputs aside."""
+    return [(cell.id, cell.cell_type, cell.source) for cell in notebook.cells]
+
+
 if __name__ == "__main__":
-    for path in build():
+    import sys
+
+    for path in build(execute="--execute" in sys.argv[1:]):
         print(f"wrote {path}")

@@ -38,14 +38,24 @@ PREREQUISITES = {  # notebook: [(available?, what is missing)]
 }
 
 
-def test_every_notebook_is_listed_and_built_by_the_generator(tmp_path):
+def test_every_notebook_is_listed_built_by_the_generator_and_stored_with_outputs(tmp_path):
+    """The committed notebooks' cells are what `build.py` writes, and they are stored
+    executed at full size (``build.py --execute``): every code cell ran, without an
+    error, and each notebook shows its figures."""
     spec = importlib.util.spec_from_file_location("build_notebooks", FOLDER / "build.py")
     build = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(build)
     written = build.build(tmp_path)
     assert sorted(p.stem for p in written) == sorted(PREREQUISITES)
-    for path in written:  # the committed notebooks are the generator's output
-        assert (FOLDER / path.name).read_text() == path.read_text(), f"run python notebooks/build.py ({path.name})"
+    for path in written:
+        committed = nbformat.read(FOLDER / path.name, as_version=4)
+        assert build.cells_of(committed) == build.cells_of(nbformat.read(path, as_version=4)), \
+            f"run python notebooks/build.py --execute ({path.name})"
+        code = [cell for cell in committed.cells if cell.cell_type == "code"]
+        assert all(cell.execution_count is not None for cell in code), f"{path.name} is stored unexecuted"
+        outputs = [o for cell in code for o in cell.outputs]
+        assert not [o for o in outputs if o.output_type == "error"], f"{path.name} is stored with an error"
+        assert any("image/png" in o.get("data", {}) for o in outputs), f"{path.name} is stored without its figures"
 
 
 def _missing(name):
