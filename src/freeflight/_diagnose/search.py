@@ -259,6 +259,12 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
             notes.append(f"extension {extension.name!r} failed to propose candidates: {error}")
     if not proposals:
         return []
+    proposals, set_aside = _screened(proposals, before)
+    if set_aside:
+        notes.append(f"round {round_index}: {set_aside + ONE_FLIGHT_REFITS} one-flight candidates (a flight's own "
+                     f"value of a shared coefficient) ranked by their score at the current fit; the "
+                     f"{ONE_FLIGHT_REFITS} most significant were refitted, and the correction for multiple "
+                     f"tests counts all {set_aside + ONE_FLIGHT_REFITS}")
     # Candidates that keep the model run on its extended model (identical at null), so
     # that every candidate of the round shares one compiled solve.
     home = extended(spec.model)
@@ -288,7 +294,7 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     # the library's refits over every term screened (so a round's family-wise level
     # is at most alpha for each of the two).
     from_library = sum(1 for extension, *_ in prepared if extension is library)
-    m_registered, m_library = max(total - from_library, 1), from_library + screened
+    m_registered, m_library = max(total - from_library, 1) + set_aside, from_library + screened
     results = []
     for extension, candidate, new_spec, index, null in prepared:
         refit = refits[index] if index is not None else Refit(None, error=null)
@@ -308,6 +314,60 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     # Accepted first, then by p-value (failed refits last), for the reader of the table.
     results.sort(key=lambda item: (not item[0].accepted, math.isnan(item[0].p_value), item[0].p_value))
     return results
+
+
+#: One-flight candidates (one flight's own value of a shared coefficient: two for each
+#: flight of a pitch-cubic fit) refitted in a round at most; where there are more (more
+#: than 8 flights), those of largest score statistic at the current fit (`_screened`).
+#: Each refit of a many-flight fit is a fit of every flight; without the screen a
+#: round's cost grew with the square of the flights.
+ONE_FLIGHT_REFITS = 16
+
+
+def _one_flight(candidate, before) -> tuple[int, int] | None:
+    """``(column, flight)`` of a candidate that only gives one flight its own value
+    of a free shared unknown (``per_flight=("C3[run582]",)``), else None."""
+    if candidate.model is not None or candidate.free or candidate.fix or len(candidate.per_flight) != 1:
+        return None
+    try:
+        base, flight = split_name(candidate.per_flight[0])
+    except ParameterError:
+        return None
+    names = list(before.flights.names)
+    if flight is None or flight not in names or base not in before.free:
+        return None
+    return list(before.free).index(base), names.index(flight)
+
+
+def _screened(proposals, before):
+    """`proposals` ``[(extension, candidate)]`` with the one-flight candidates
+    (`_one_flight`) cut to the `ONE_FLIGHT_REFITS` of largest score statistic where
+    there are more, and how many were set aside.
+
+    The candidate's column at the current fit is its coefficient's column z of the
+    Jacobian J on the flight's rows alone (it spans what the extended fit spans); its
+    score statistic ``(z^T r)^2 / (z^T z - z^T J (J^T J)^+ J^T z)`` (independent
+    noise, as the term library's screen; the common variance does not change the
+    order) needs no refit. The rule then judges the refits; the Bonferroni count
+    includes every candidate set aside."""
+    one = [(i, where) for i, (_, candidate) in enumerate(proposals)
+           if (where := _one_flight(candidate, before)) is not None]
+    if len(one) <= ONE_FLIGHT_REFITS:
+        return proposals, 0
+    jacobian, residuals = np.asarray(before.jacobian), np.asarray(before.residual_vector).ravel()
+    n_flights = len(before.flights)
+    rows = jacobian.shape[0] // n_flights  # the residual vector runs flights x stations x channels
+    inverse = np.linalg.pinv(jacobian.T @ jacobian)
+    statistics = []
+    for _, (column, flight) in one:
+        block = jacobian[flight * rows: (flight + 1) * rows]
+        z = block[:, column]
+        projected = block.T @ z
+        left = float(z @ z - projected @ inverse @ projected)
+        statistics.append(float(z @ residuals[flight * rows: (flight + 1) * rows]) ** 2 / left if left > 0 else 0.0)
+    order = np.argsort(statistics, kind="stable")[::-1]
+    dropped = {one[k][0] for k in order[ONE_FLIGHT_REFITS:]}
+    return [p for i, p in enumerate(proposals) if i not in dropped], len(dropped)
 
 
 #: Fits whose sums of squares agree to this (relative) are the same fit (the data
