@@ -14,7 +14,8 @@ freeflight. The measures of the discovery issue:
 - causes outside the registry (run584's stations recorded 3 ft short from x = 100
   ft on; a bias of run584 drifting to 2 deg) get no confident registry cause:
   either no finding and the structure described where it is, or findings that say
-  they explain the data in part only;
+  they explain the data in part only; the drift, which the term library has, may be
+  found as its library term;
 - a softening cubic static moment in a linear tricyclic flight is found by the term
   library as ``a'' ~ a A^2`` with the truth's coefficient, a user's term where it
   was hidden, and a sin(2 alpha) static moment as that term or as C4 with the term
@@ -104,16 +105,28 @@ def _offset_or_drift(seed, kind):
 @pytest.mark.parametrize("seed", range(3))
 def test_a_cause_outside_the_registry_gets_no_confident_registry_name(kind, seed):
     diagnosis = _diagnose(_offset_or_drift(seed, kind))
-    for finding in diagnosis.findings:  # a finding must say it explains the data in part only
-        assert diagnosis.remaining or finding.rivals, diagnosis.summary()
+    for finding in diagnosis.findings:  # a registry finding must say it explains the data in part only
+        assert finding.effect == "term" or diagnosis.remaining or finding.rivals, diagnosis.summary()
     if kind == "offset":
         # measured: no finding, and the structure named at run584 from x ~ 90 to 124 ft
         assert not diagnosis.findings, diagnosis.summary()
         where = [text for text in diagnosis.remaining if "run584 alpha" in text]
         assert where and "largest between x = 89.78 and 123.7" in where[0], diagnosis.remaining
         assert "no candidate explains" in where[0]
-    else:  # measured: the residual correlation named at run584, with the drift it carries
-        assert any("in run584" in text and "drift by +" in text for text in diagnosis.remaining), diagnosis.remaining
+    else:
+        # The drift is no registered effect but it is a library term (a drift of
+        # run584's alpha, ``alpha ~ x [run584]``): found as that term, or as another
+        # term of run584 with that one named as its rival (the cause not determined),
+        # or, where the screen misses it, the residual correlation named at run584
+        # with the drift it carries. (Before the screen's score was computed from one
+        # SVD, terms already in the fit's span got rounding-noise statistics of 1e23
+        # and took the screen's places: the structure was only described.)
+        terms = [f for f in diagnosis.findings if f.effect == "term" and f.target == "run584"]
+        drift = "alpha ~ x [run584]"
+        assert (any(f.label == drift or drift in f.rivals for f in terms)
+                or any("in run584" in text and "drift by +" in text for text in diagnosis.remaining)), \
+            diagnosis.summary()
+        assert all(f.effect == "term" for f in diagnosis.findings), diagnosis.summary()  # no registry cause
 
 
 def test_checks_of_colored_noise_are_generalised_least_squares():

@@ -47,22 +47,25 @@ def test_the_one_flight_candidates_are_cut_to_the_most_significant(base):
     assert f"C3[{ODD}]" in {c.per_flight[0] for _, c in kept if c.per_flight}
 
 
-def test_the_screen_score_is_the_term_librarys(base):
-    """The statistic `_screened` ranks by equals `terms._score` (least squares against
-    the fit's Jacobian) on the same column, up to the common variance (to 1e-4: the
-    screen's normal equations square the Jacobian's condition; only the order counts)."""
+def test_the_screen_score_equals_an_explicit_least_squares(base):
+    """The statistic both screens rank by (`terms.Complement`: one SVD, then the
+    flight's rows only) equals the score by an explicit least squares against the
+    whole Jacobian (`terms._score`), for a column of one flight and of all flights."""
     jacobian, residuals = np.asarray(base.jacobian), np.asarray(base.residual_vector).ravel()
     rows = jacobian.shape[0] // len(base.flights)
-    inverse = np.linalg.pinv(jacobian.T @ jacobian)
+    complement = terms.Complement(jacobian)
+    rng = np.random.default_rng(0)
     for name in ("C3", "C1"):
         column = list(base.free).index(name)
         for flight in (0, 7):
+            where = slice(flight * rows, (flight + 1) * rows)
             z = np.zeros(jacobian.shape[0])
-            z[flight * rows: (flight + 1) * rows] = jacobian[flight * rows: (flight + 1) * rows, column]
-            block = jacobian[flight * rows: (flight + 1) * rows]
-            projected = block.T @ z[flight * rows: (flight + 1) * rows]
-            ours = float(z @ residuals) ** 2 / float(z @ z - projected @ inverse @ projected)
-            assert ours == pytest.approx(terms._score(z, residuals, jacobian, 1.0), rel=1e-4)
+            z[where] = jacobian[where, column]
+            ours = complement.score(z[where], residuals[where], where)
+            assert ours == pytest.approx(terms._score(z, residuals, jacobian, 1.0), rel=1e-9)
+    g = rng.normal(size=jacobian.shape[0])  # a column of every flight
+    assert complement.score(g, residuals) == pytest.approx(terms._score(g, residuals, jacobian, 1.0), rel=1e-9)
+    assert complement.score(jacobian[:, 0], residuals) is None  # in the span: no test
 
 
 def test_few_flights_refit_every_candidate(base):

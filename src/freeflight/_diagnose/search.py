@@ -60,7 +60,7 @@ from .batch import Job, Refit, padded_size, refit_many
 from .checks import adequacy, residual_checks
 from .findings import RIVAL_MARGIN, Diagnosis, Finding
 from .stats import f_sf
-from .terms import TermLibrary, screen
+from .terms import Complement, TermLibrary, screen
 from .variants import extended
 
 library = TermLibrary()
@@ -344,27 +344,24 @@ def _screened(proposals, before):
     (`_one_flight`) cut to the `ONE_FLIGHT_REFITS` of largest score statistic where
     there are more, and how many were set aside.
 
-    The candidate's column at the current fit is its coefficient's column z of the
+    The candidate's column at the current fit is its coefficient's column of the
     Jacobian J on the flight's rows alone (it spans what the extended fit spans); its
-    score statistic ``(z^T r)^2 / (z^T z - z^T J (J^T J)^+ J^T z)`` (independent
-    noise, as the term library's screen; the common variance does not change the
-    order) needs no refit. The rule then judges the refits; the Bonferroni count
-    includes every candidate set aside."""
+    score statistic against J (`terms.Complement`, independent noise, as the term
+    library's screen; the common variance does not change the order) needs no
+    refit. The rule then judges the refits; the Bonferroni count includes every
+    candidate set aside."""
     one = [(i, where) for i, (_, candidate) in enumerate(proposals)
            if (where := _one_flight(candidate, before)) is not None]
     if len(one) <= ONE_FLIGHT_REFITS:
         return proposals, 0
     jacobian, residuals = np.asarray(before.jacobian), np.asarray(before.residual_vector).ravel()
-    n_flights = len(before.flights)
-    rows = jacobian.shape[0] // n_flights  # the residual vector runs flights x stations x channels
-    inverse = np.linalg.pinv(jacobian.T @ jacobian)
+    rows = jacobian.shape[0] // len(before.flights)  # the residual vector runs flights x stations x channels
+    complement = Complement(jacobian)
     statistics = []
     for _, (column, flight) in one:
-        block = jacobian[flight * rows: (flight + 1) * rows]
-        z = block[:, column]
-        projected = block.T @ z
-        left = float(z @ z - projected @ inverse @ projected)
-        statistics.append(float(z @ residuals[flight * rows: (flight + 1) * rows]) ** 2 / left if left > 0 else 0.0)
+        where = slice(flight * rows, (flight + 1) * rows)
+        statistic = complement.score(jacobian[where, column], residuals[where], where)
+        statistics.append(0.0 if statistic is None else statistic)
     order = np.argsort(statistics, kind="stable")[::-1]
     dropped = {one[k][0] for k in order[ONE_FLIGHT_REFITS:]}
     return [p for i, p in enumerate(proposals) if i not in dropped], len(dropped)

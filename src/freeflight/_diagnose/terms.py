@@ -255,7 +255,8 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
         return [], 0
     j0, g_all = jacobian[:, others], jacobian[:, columns]
     shape = np.shape(problem.data.mask)  # (F, S, C)
-    flight_of_row = np.repeat(np.arange(shape[0]), shape[1] * shape[2])
+    rows = shape[1] * shape[2]  # residual rows per flight
+    complement = Complement(j0)
     variance = before.sd**2 if problem.noise.estimated else 1.0
     # The screen ranks by the independent-noise score: where the residuals are colored
     # their model also absorbs the structure a term would explain (smooth model error
@@ -268,10 +269,11 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
     tested = len(names) * len(versions)
     for k in range(len(names)):
         for f in versions:
-            g = g_all[:, k] if f is None else np.where(flight_of_row == f, g_all[:, k], 0.0)
+            where = slice(None) if f is None else slice(f * rows, (f + 1) * rows)
+            g = g_all[where, k]
             if not np.any(g):
                 continue
-            statistic = _score(g, residuals, j0, variance)
+            statistic = complement.score(g, residuals[where], where, variance)
             if statistic is None:
                 continue
             p = chi2_sf(statistic, 1.0)
@@ -287,9 +289,33 @@ def screen(spec, before, flights, integrator, terms: Sequence[Term] = ()):
     return out, tested
 
 
+class Complement:
+    """What the columns of a Jacobian `j0` ``(m, p)`` leave of other columns, for
+    score statistics: one SVD (its rank cut as ``lstsq``'s), then each column costs
+    only its rows, so that the columns of every flight alone (zero elsewhere) cost
+    what one column of all flights does."""
+
+    def __init__(self, j0):
+        u, singular, _ = np.linalg.svd(np.asarray(j0, dtype=float), full_matrices=False)
+        cut = singular[0] * max(np.shape(j0)) * np.finfo(float).eps if singular.size else 0.0
+        self.basis = u[:, singular > cut]
+
+    def score(self, g, r, where=slice(None), variance=1.0):
+        """The score statistic ``(g^T r)^2 / (variance |g_perp|^2)`` of the column that
+        is `g` on the rows `where` and zero elsewhere, against the residuals `r` on
+        those rows (independent noise of `variance`), or None where `g` lies in the
+        columns' span."""
+        h = self.basis[where].T @ g
+        left = variance * float(g @ g - h @ h)
+        if not left > 1e-12 * variance * float(g @ g):
+            return None
+        return float(g @ r) ** 2 / left
+
+
 def _score(g, r, j0, variance):
     """The score statistic of column `g` against residuals `r` and Jacobian `j0`
-    (independent noise of `variance`)."""
+    (independent noise of `variance`) by an explicit least squares: `Complement`'s
+    reference."""
     coefficients, *_ = np.linalg.lstsq(j0, g, rcond=None)
     g_perp = g - j0 @ coefficients
     denominator = variance * float(g_perp @ g_perp)
