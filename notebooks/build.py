@@ -225,13 +225,15 @@ the end": its model had no simulated window cutouts. Its residuals are the ones 
 look at; notebook 05 lets `freeflight.diagnose` find the cause automatically.
 """),
     code('''
-fig, ax = plt.subplots(figsize=(8, 3.6))
-for flight in flights:
-    ax.plot(flight.x, result.residuals[flight.name]["alpha"], "o-", ms=3, lw=0.8, label=flight.name,
-            alpha=1.0 if flight.name == "run582" else 0.35)
-ax.axhline(0, color="k", lw=0.8)
-ax.set(xlabel="distance x (ft)", ylabel="residual (deg)", title="Residuals (measured - fitted)")
-ax.legend(ncols=4);
+STRIP = 4.0  # deg between the flights' zero lines: one strip per flight
+fig, ax = plt.subplots(figsize=(8, 4.4))
+for k, flight in enumerate(flights):
+    ax.axhline(-k * STRIP, color="k", lw=0.6)
+    ax.plot(flight.x, result.residuals[flight.name]["alpha"] - k * STRIP, "o-", ms=3, lw=0.8,
+            color="C1" if flight.name == "run582" else "C0")
+ax.set_yticks([-k * STRIP for k in range(len(flights))], flights.names)
+ax.set(xlabel="distance x (ft)",
+       title=f"Residuals (measured - fitted), one strip per flight, zero lines {STRIP:g} deg apart");
 '''),
     md("""
 As in the paper, the three flights whose models had the same geometry can be analysed
@@ -450,15 +452,16 @@ with 0.5° noise the eye barely sees it, the statistics do.
 """),
     code('''
 finding = diagnosis.findings[0]
-fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, sharey=True)
+STRIP = 4.0  # deg between the flights' zero lines: one strip per flight
+fig, axes = plt.subplots(1, 2, figsize=(10, 4.4), sharex=True, sharey=True)
 for ax, fit, label in zip(axes, (finding.before, finding.after), ("before", "after")):
-    for flight in flights:
-        ax.plot(flight.x, fit.residuals[flight.name]["alpha"], "o-", ms=3, lw=0.8, label=flight.name,
-                alpha=1.0 if flight.name == finding.target else 0.3)
-    ax.axhline(0, color="k", lw=0.8)
-    ax.set(ylabel="residual (deg)", title=f"{label}: sd {fit.sd:.3f} deg")
-axes[0].legend(ncols=4, fontsize=8)
-axes[1].set_xlabel("distance x (ft)")
+    for k, flight in enumerate(flights):
+        ax.axhline(-k * STRIP, color="k", lw=0.6)
+        ax.plot(flight.x, fit.residuals[flight.name]["alpha"] - k * STRIP, "o-", ms=3, lw=0.8,
+                color="C1" if flight.name == finding.target else "C0")
+    ax.set(xlabel="distance x (ft)", title=f"{label}: sd {fit.sd:.3f} deg")
+axes[0].set_yticks([-k * STRIP for k in range(len(flights))], flights.names)
+fig.suptitle(f"Residuals (measured - fitted), zero lines {STRIP:g} deg apart")
 fig.tight_layout()
 '''),
     md("""
