@@ -406,6 +406,28 @@ def _parse_value(cell: str, where: str, *, required: bool = False) -> float:
     return value
 
 
+def _records(text: str, path: str):
+    """The records of a CSV text: first its header (names stripped), then ``(line,
+    fields)`` for each data row, lazily, so that a header's problem is reported
+    before any row's. Blank lines are skipped; a row whose field count is not the
+    header's, or malformed CSV, raises `DataError` naming the line (the 1-based line
+    where the record starts: quoted fields may span lines)."""
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header, line = None, 1
+    try:
+        for fields in reader:
+            if fields and header is None:
+                header = [f.strip() for f in fields]
+                yield header
+            elif fields:
+                if len(fields) != len(header):
+                    raise DataError(f"{path}, row {line}: {len(fields)} fields, header has {len(header)}")
+                yield line, fields
+            line = reader.line_num + 1
+    except csv.Error as exc:
+        raise DataError(f"{path}, row {line}: malformed CSV ({exc})") from None
+
+
 def _parse_csv(text: str, path: str, flight: str, x: str) -> _Table:
     """The rows of a CSV text, checked in file order, as a `_Table`.
 
@@ -414,35 +436,27 @@ def _parse_csv(text: str, path: str, flight: str, x: str) -> _Table:
     2015), reads a blank line like a row of empty cells, fails on blank lines before
     the header, and keeps no line numbers, while every check here names the line.
     """
-    reader = csv.reader(io.StringIO(text, newline=""))
     names: list[str] = []
     flights: list[str] = []
     stations: list[float] = []
     rows: list[list[float]] = []
     lines: list[int] = []
-    header, line = None, 1
-    try:
-        for fields in reader:
-            if fields and header is None:
-                header = [f.strip() for f in fields]
-                data = _check_columns(header, flight, x, path)
-                names = [header[i] for i in data]
-                iflight, ix = header.index(flight), header.index(x)
-            elif fields:  # blank lines are skipped
-                where = f"{path}, row {line}"
-                if len(fields) != len(header):
-                    raise DataError(f"{where}: {len(fields)} fields, header has {len(header)}")
-                name = fields[iflight].strip()
-                problem = _name_problem(name)
-                if problem:
-                    raise DataError(f"{where}, column {flight!r}: {problem}")
-                stations.append(_parse_value(fields[ix], f"{where}, column {x!r}", required=True))
-                rows.append([_parse_value(fields[i], f"{where}, column {header[i]!r}") for i in data])
-                flights.append(name)
-                lines.append(line)
-            line = reader.line_num + 1  # next record's first line; quoted fields may span lines
-    except csv.Error as exc:
-        raise DataError(f"{path}, row {line}: malformed CSV ({exc})") from None
+    records = _records(text, path)
+    header = next(records, None)
+    if header is not None:
+        data = _check_columns(header, flight, x, path)
+        names = [header[i] for i in data]
+        iflight, ix = header.index(flight), header.index(x)
+    for line, fields in records:
+        where = f"{path}, row {line}"
+        name = fields[iflight].strip()
+        problem = _name_problem(name)
+        if problem:
+            raise DataError(f"{where}, column {flight!r}: {problem}")
+        stations.append(_parse_value(fields[ix], f"{where}, column {x!r}", required=True))
+        rows.append([_parse_value(fields[i], f"{where}, column {header[i]!r}") for i in data])
+        flights.append(name)
+        lines.append(line)
     if not flights:
         raise DataError(f"{path}: no data rows (header only)")
     values = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
@@ -515,11 +529,12 @@ def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mappi
         raise DataError(f"read_flights: layout={layout!r}; expected 'long' or 'wide'")
     if columns is not None:
         return _renamed(read_flights(source, flight=flight, x=x, layout=layout), columns)
-    if layout == "wide":
-        return _read_wide(source, x)
     if _is_dataframe(source):
-        from ._frame import frame_columns
+        from ._frame import frame_columns, frame_wide
 
+        if layout == "wide":
+            header, stations, values, labels = frame_wide(source, x)
+            return Flights(_assemble(_long_of_wide("DataFrame", header, stations, values, labels, "index")))
         names, flights, stations, values, labels = frame_columns(source, flight, x)
         return Flights(_assemble(_Table("DataFrame", names, flights, stations, values, labels, "index")))
     if not isinstance(source, (str, os.PathLike)):
@@ -528,49 +543,30 @@ def read_flights(source, *, flight: str = "flight", x: str = "x", columns: Mappi
     if not isinstance(path, str):
         raise DataError(f"read_flights: cannot read a {type(path).__name__} path; pass a str or pathlib.Path")
     text, digest = _read_text(path)
-    return Flights(_assemble(_parse_csv(text, path, flight, x)), source=path, sha256=digest)
+    table = _parse_wide_csv(text, path, x) if layout == "wide" else _parse_csv(text, path, flight, x)
+    return Flights(_assemble(table), source=path, sha256=digest)
 
 
 _WIDE_NAME = re.compile(r"^(.*)\[(.*)\]$")
 
 
-def _read_wide(source, x: str) -> Flights:
-    """`read_flights` of the wide layout: the table read, then each ``NAME[FLIGHT]``
-    column's given values made rows of the long layout (`_long_of_wide`)."""
-    if _is_dataframe(source):
-        from ._frame import frame_wide
-
-        header, stations, values, labels = frame_wide(source, x)
-        return Flights(_assemble(_long_of_wide("DataFrame", header, stations, values, labels, "index")))
-    if not isinstance(source, (str, os.PathLike)):
-        raise DataError(f"read_flights: cannot read a {type(source).__name__}; pass a path or a pandas DataFrame")
-    path = os.fspath(source)
-    text, digest = _read_text(path)
-    rows, lines, header = [], [], None
-    reader = csv.reader(io.StringIO(text, newline=""))
-    line = 1
-    try:
-        for fields in reader:
-            if fields and header is None:
-                header = [f.strip() for f in fields]
-                if x not in header:
-                    raise DataError(f"{path}: missing required column {x!r} (columns: {', '.join(header)})")
-            elif fields:
-                if len(fields) != len(header):
-                    raise DataError(f"{path}, row {line}: {len(fields)} fields, header has {len(header)}")
-                rows.append([_parse_value(cell, f"{path}, row {line}, column {name!r}", required=name == x)
-                             for name, cell in zip(header, fields)])
-                lines.append(line)
-            line = reader.line_num + 1
-    except csv.Error as exc:
-        raise DataError(f"{path}, row {line}: malformed CSV ({exc})") from None
+def _parse_wide_csv(text: str, path: str, x: str) -> _Table:
+    """The wide layout's CSV text as the long layout's `_Table`: the rows read (`_records`),
+    then each ``NAME[FLIGHT]`` column's given values made rows (`_long_of_wide`)."""
+    records = _records(text, path)
+    header, rows, lines = next(records, None), [], []
+    if header is not None and x not in header:
+        raise DataError(f"{path}: missing required column {x!r} (columns: {', '.join(header)})")
+    for line, fields in records:
+        rows.append([_parse_value(cell, f"{path}, row {line}, column {name!r}", required=name == x)
+                     for name, cell in zip(header, fields)])
+        lines.append(line)
     if not rows:
         raise DataError(f"{path}: no data rows" + (" (header only)" if header else ""))
     values = np.array(rows, dtype=np.float64)
     ix = header.index(x)
     others = [i for i in range(len(header)) if i != ix]
-    table = _long_of_wide(path, [header[i] for i in others], values[:, ix], values[:, others], lines, "rows")
-    return Flights(_assemble(table), source=path, sha256=digest)
+    return _long_of_wide(path, [header[i] for i in others], values[:, ix], values[:, others], lines, "rows")
 
 
 def _long_of_wide(source, header, stations, values, labels, word) -> _Table:

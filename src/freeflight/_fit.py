@@ -30,6 +30,7 @@ from . import _policy as policy
 from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
 from ._result import FitResult, IterationRecord, make_result, residuals_in_units
+from ._start import common_stations
 
 
 def fit(
@@ -247,16 +248,16 @@ def poor_fit(result: FitResult) -> str | None:
     problem, limit = result.problem, policy.POOR_FIT
     mask = np.asarray(problem.data.mask) > 0
     residuals = residuals_in_units(problem, result.residual_vector)
-    values = np.asarray(problem.data.measured)
-    measured = np.abs(values)
-    x = np.asarray(problem.data.x)
+    measured = np.abs(np.asarray(problem.data.measured))
     names = list(result.flights.names)
     for k, channel in enumerate(result.model.channel_names):
         used = mask[..., k]
         exact = policy.EXACT_SHARE * float(np.max(measured[..., k][used], initial=0.0))
         squares = np.where(used, residuals[..., k], 0.0) ** 2
         own = np.sqrt(squares.sum(axis=1) / np.maximum(used.sum(axis=1), 1))
-        spread = _scatters(x, values[..., k], used)
+        spread = np.full(len(names), np.nan)  # the data's scatter, once per set of common stations
+        for stations, rows, indices in common_stations(result.flights, channel):
+            spread[indices] = _noise.scatter_rows(stations, rows)
         usable = np.isfinite(spread)
         if usable.any():
             level = float(np.sqrt(squares[usable].sum() / used[usable].sum()))
@@ -319,19 +320,6 @@ def _continued(first: FitResult, refit: FitResult, why: str, **fields) -> FitRes
                                steps=first.steps + refit.steps, warnings=(*first.notes, *refit.warnings),
                                notes=first.notes, refits=(*first.refits, (len(first.log), why)) if len(refit.log) > 1
                                else first.refits, **fields)
-
-
-def _scatters(x, values, used) -> np.ndarray:
-    """`freeflight._noise.scatter` of every flight's rows ``(F, S)`` where `used`,
-    computed once per set of measured stations (`_noise.scatter_rows`)."""
-    spread = np.full(len(values), np.nan)
-    groups: dict = {}
-    for i in range(len(values)):
-        groups.setdefault(x[i][used[i]].tobytes(), []).append(i)
-    for members in groups.values():
-        keep = used[members[0]]
-        spread[members] = _noise.scatter_rows(x[members[0]][keep], values[members][:, keep])
-    return spread
 
 
 def _median_of_others(values) -> np.ndarray:

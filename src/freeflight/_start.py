@@ -123,7 +123,7 @@ def default_start(model, flights, fixed):
     for channel, state in (model.channels.items() if hasattr(model.channels, "items") else ()):
         present = [flight for flight in flights if channel in flight.columns]
         for x, rows, indices in common_stations(present, channel):
-            for name, value in zip((present[i].name for i in indices), np.atleast_1d(extrapolate_to_origin(x, rows))):
+            for name, value in zip((present[i].name for i in indices), extrapolate_to_origin(x, rows)):
                 start[f"{state}0[{name}]"] = float(value)
     return start
 
@@ -190,9 +190,9 @@ def common_stations(flights, channel, minimum: int = 1):
     for i, flight in enumerate(flights):
         x, values = measured(flight, channel)
         if len(x) >= minimum:
-            groups.setdefault(x.tobytes(), (x, [], []))
-            groups[x.tobytes()][1].append(values)
-            groups[x.tobytes()][2].append(i)
+            _, rows, indices = groups.setdefault(x.tobytes(), (x, [], []))
+            rows.append(values)
+            indices.append(i)
     return [(x, np.array(rows, dtype=float), np.array(indices)) for x, rows, indices in groups.values()]
 
 
@@ -284,8 +284,8 @@ def damped_sinusoids(x, rows, *, frequencies=200, dampings=21, fine=21):
     A coarser grid than `oscillation_estimate`'s (200 x 21, refined once on 21 x 21:
     still ~17 frequencies within a one-cycle slip over the span; this is a start for
     the corrections of one flight among thousands, where the host's time per flight
-    counts), searched by `_grid_gain` on the coarse grid. Measured: 0.1 ms per flight (0.5 ms on the single fit's grid with per-row normal
-    equations).
+    counts), searched by `_grid_gain` on the coarse grid. Measured: 0.1 ms per flight
+    (0.5 ms on the single fit's grid with per-row normal equations).
     """
     x, rows = np.asarray(x, dtype=float), np.asarray(rows, dtype=float)
     span, spacing = x[-1], np.median(np.diff(x))

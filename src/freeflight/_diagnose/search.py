@@ -324,19 +324,19 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
 ONE_FLIGHT_REFITS = 16
 
 
-def _one_flight(candidate, before) -> tuple[int, int] | None:
+def _one_flight(candidate, columns: Mapping[str, int], flights: Mapping[str, int]) -> tuple[int, int] | None:
     """``(column, flight)`` of a candidate that only gives one flight its own value
-    of a free shared unknown (``per_flight=("C3[run582]",)``), else None."""
+    of a free shared unknown (``per_flight=("C3[run582]",)``), else None; `columns`
+    and `flights` index the current fit's free names and flights."""
     if candidate.model is not None or candidate.free or candidate.fix or len(candidate.per_flight) != 1:
         return None
     try:
         base, flight = split_name(candidate.per_flight[0])
     except ParameterError:
         return None
-    names = list(before.flights.names)
-    if flight is None or flight not in names or base not in before.free:
+    if flight not in flights or base not in columns:
         return None
-    return list(before.free).index(base), names.index(flight)
+    return columns[base], flights[flight]
 
 
 def _screened(proposals, before):
@@ -350,8 +350,10 @@ def _screened(proposals, before):
     library's screen; the common variance does not change the order) needs no
     refit. The rule then judges the refits; the Bonferroni count includes every
     candidate set aside."""
+    columns = {name: i for i, name in enumerate(before.free)}
+    flights = {name: f for f, name in enumerate(before.flights.names)}
     one = [(i, where) for i, (_, candidate) in enumerate(proposals)
-           if (where := _one_flight(candidate, before)) is not None]
+           if (where := _one_flight(candidate, columns, flights)) is not None]
     if len(one) <= ONE_FLIGHT_REFITS:
         return proposals, 0
     jacobian, residuals = np.asarray(before.jacobian), np.asarray(before.residual_vector).ravel()
