@@ -42,14 +42,16 @@ def test_every_catalog_model_has_what_a_fit_and_a_diagnosis_need(name):
 def test_every_catalog_model_fits_its_example_from_its_own_start(name, seed):
     model = ff.models.get(name)
     flights = example_flights(model, seed)
+    noise = model.example.noise
+    known = isinstance(noise, dict)  # channels in their own units (a spark range): the sigmas are given
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
-        result = ff.fit(model, flights)
-    noise = model.example.noise
+        result = ff.fit(model, flights, noise=dict(noise) if known else None)
     assert result.converged, result.message
-    # The fit reaches the noise: sd^2 dof / noise^2 is chi-square with dof degrees of freedom.
+    # The fit reaches the noise: sd^2 dof / noise^2 is chi-square with dof degrees of freedom
+    # (known sigmas: the normalised sd, whose noise is 1).
     dof = result.n_observations - result.n_free
-    low, high = np.sqrt(stats.chi2.ppf([0.0005, 0.9995], dof) / dof) * noise
+    low, high = np.sqrt(stats.chi2.ppf([0.0005, 0.9995], dof) / dof) * (1.0 if known else noise)
     assert low < result.sd < high, (result.sd, noise, low, high)
     for parameter in result.parameters.values():
         if parameter.fixed:

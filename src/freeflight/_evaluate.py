@@ -149,6 +149,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
     def one_rhs(s, y, c, k, kn, sp):
         return flight_functions(model, c, k, kn, sp)[0](s, y)
 
+    initial = jax.vmap(model.initial_state)(initial, coefficients, constants)
     bounded, limits = blow_up_limit(model, integrator, initial)
 
     def alive(ys):  # (n, ..., n_states) -> (n,)

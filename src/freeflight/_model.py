@@ -55,6 +55,11 @@ ROLES = (
     "roll-acceleration",  # roll-rate change along the path (p1)
     "bias",  # constant offset of a measured channel
     "density-gradient",  # relative density change per unit distance
+    "drag",  # zero-yaw drag or axial force (CX0)
+    "yaw-drag",  # axial force growing with the square of the yaw (CX2)
+    "normal-force",  # normal force per angle of attack (CNa)
+    "magnus-force",  # Magnus force (CYpa)
+    "spin-damping",  # roll damping moment (Clp)
 )
 
 
@@ -87,7 +92,7 @@ class Example:
     `values` gives every coefficient and initial condition by base name (held ones
     may be left out); the rest are `freeflight.synthesize`'s arguments: station count
     and `length` (from `first`), known `constants` and `profiles`, and the Gaussian
-    measurement `noise` (the channels' units).
+    measurement `noise` (the channels' units; one number, or ``{channel: sd}``).
     """
 
     values: Mapping[str, float]
@@ -96,7 +101,7 @@ class Example:
     first: float = 0.0
     constants: Mapping[str, float] = dataclasses.field(default_factory=dict)
     profiles: Mapping[str, object] = dataclasses.field(default_factory=dict)
-    noise: float = 0.1
+    noise: float | Mapping[str, float] = 0.1
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,7 +112,7 @@ class Model:
 
     - `name`: catalog name, e.g. ``"pitch-cubic"``.
     - `states`: names of the integrated states, in order. The initial condition of
-      state ``s`` is the unknown ``s0``.
+      state ``s`` is the unknown ``s0`` (unless `initial` says otherwise).
     - `coefficients`: names of the constant coefficients of the vector field.
     - `vector_field`: ``f(x, state, coef, inputs) -> {state: derivative}``, pure JAX;
       ``state``, ``coef`` and ``inputs`` are dicts of scalars; derivatives are with
@@ -145,6 +150,13 @@ class Model:
     - `description`: one paragraph for ``freeflight models`` and the docs.
     - `unbounded`: states that may legitimately grow without bound (e.g. a roll
       angle integrated from a roll rate); the integrator's blow-up check ignores them.
+    - `initial`: optional ``initial(ic, coef, inputs) -> {state: value}``, the state
+      at x = 0 from the initial-condition unknowns ``ic`` named by
+      `initial_names` (pure JAX, like the vector field; ``inputs`` holds the
+      constants). For states that are not themselves good unknowns, e.g. a unit
+      vector (`six-dof`'s body axis, from two angles). Without it the unknowns
+      are the states' initial values ``s0``.
+    - `initial_names`: the names of those unknowns (only with `initial`).
 
     The functions are traced once when the model is built (`jax.eval_shape` on
     scalar placeholders: no compilation, a few milliseconds): `vector_field`, `observe` and `density_variant` (whose ``coef`` also
@@ -173,6 +185,8 @@ class Model:
     batch_start: Callable | None = None
     density_variant: Callable | None = None
     example: Example | None = None
+    initial: Callable | None = None
+    initial_names: tuple[str, ...] = ()
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -181,6 +195,7 @@ class Model:
         set_("constants", tuple(self.constants))
         set_("profiles", tuple(self.profiles))
         set_("unbounded", tuple(self.unbounded))
+        set_("initial_names", tuple(self.initial_names))
         if isinstance(self.channels, Mapping):
             set_("channels", _frozen(self.channels))
         else:
@@ -205,6 +220,9 @@ class Model:
         for name in names:
             if not name.isidentifier():
                 raise ModelError(f"{where}: {name!r} is not a valid name (letters, digits, underscore)")
+        if (self.initial is None) != (not self.initial_names):
+            raise ModelError(f"{where}: initial and initial_names go together (the state at x = 0 and the "
+                             "names of the unknowns it is made of)")
         if not self.channels:
             raise ModelError(f"{where}: no measured channels")
         if isinstance(self.channels, Mapping):
@@ -232,8 +250,21 @@ class Model:
 
     @property
     def initial_conditions(self) -> tuple[str, ...]:
-        """Names of the initial-condition unknowns: ``s0`` for every state ``s``."""
+        """Names of the initial-condition unknowns: `initial_names`, else ``s0`` for
+        every state ``s``."""
+        if self.initial is not None:
+            return self.initial_names
         return tuple(f"{s}0" for s in self.states)
+
+    def initial_state(self, initial, coefficients, constants):
+        """The state vector at x = 0 (ordered as `states`) from the initial-condition
+        unknowns `initial` (ordered as `initial_conditions`), `coefficients` and
+        `constants` (vectors in the model's orders); JAX, differentiable."""
+        if self.initial is None:
+            return initial
+        state = self.initial(dict(zip(self.initial_names, initial)), dict(zip(self.coefficients, coefficients)),
+                             dict(zip(self.constants, constants)))
+        return jnp.stack([jnp.asarray(state[s], dtype=initial.dtype) for s in self.states])
 
     @property
     def parameters(self) -> tuple[str, ...]:
@@ -389,10 +420,12 @@ def _unknown_name_message(model: Model, function: str, error: _UnknownName, coef
 
 
 def _trace(model: Model, function: str, fn: Callable, coefficients: tuple[str, ...], expected: tuple[str, ...],
-           kind: str) -> None:
+           kind: str, reads: tuple[str, ...] | None = None) -> None:
     """Trace ``fn(x, state, coef, inputs)`` once on scalar placeholders; raise a
-    one-line `ModelError` for whatever goes wrong."""
-    states, inputs = model.states, model.inputs
+    one-line `ModelError` for whatever goes wrong. `reads`: the names of its first
+    dict (default the states; `initial` reads its unknowns and the constants)."""
+    states = model.states if reads is None else reads
+    inputs = model.inputs if reads is None else model.constants
     # float64 where x64 is on (the package turns it on), float32 otherwise: no warning either way.
     scalar = jax.ShapeDtypeStruct((), jax.dtypes.canonicalize_dtype(jnp.float64))
     leaves = (scalar,) * (len(states) + len(coefficients) + len(inputs))
@@ -443,6 +476,9 @@ def check_functions(model: Model) -> None:
     if model.density_variant is not None:
         coefficients = model.coefficients + ((DENSITY_GRADIENT,) if DENSITY_GRADIENT not in model.coefficients else ())
         _trace(model, "density variant", model.density_variant, coefficients, model.states, "state")
+    if model.initial is not None:
+        _trace(model, "initial", lambda x, ic, coef, inputs: model.initial(ic, coef, inputs), model.coefficients,
+               model.states, "state", reads=model.initial_names)
 
 
 def channel_unit(model: Model, channel: str) -> str:

@@ -47,7 +47,7 @@ def _observed_and_jacobian(model, integrator, vector, x, constants, knots, splin
 
 
 def jacobian(
-    model: Model,
+    model: Model | str,
     values: Mapping[str, float],
     x,
     *,
@@ -64,6 +64,9 @@ def jacobian(
     ``partials[channel][parameter]`` of shape (S,): d channel / d parameter at every
     station, for every coefficient and initial condition of the model.
     """
+    from .models import get
+
+    model = get(model)
     values = {**model.held, **values}
     vector = jnp.array([values[n] for n in model.parameters], dtype=float)
     out, jac = _observed_and_jacobian(model, integrator, vector, *_single_flight_inputs(model, x, constants, profiles))
@@ -76,7 +79,7 @@ def jacobian(
 
 
 def finite_difference(
-    model: Model,
+    model: Model | str,
     values: Mapping[str, float],
     x,
     *,

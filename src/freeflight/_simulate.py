@@ -221,12 +221,13 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
     """One flight integrated from x = 0 and observed at stations `x`.
 
     `coefficients` and `initial` are vectors ordered as ``model.coefficients`` and
-    ``model.states``; `breaks` the knots of profiles that are not smooth
+    ``model.initial_conditions`` (`Model.initial_state` makes the state at x = 0); `breaks` the knots of profiles that are not smooth
     (`controller`); `tolerance` ``(rtol, atol)`` (default the integrator's). Returns ``(states (S, n_states), observed (S, C), result)``;
     both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
     diffrax's status code.
     """
     field, observe = flight_functions(model, coefficients, constants, knots, splines)
+    initial = model.initial_state(initial, coefficients, constants)
 
     def rhs(s, y, args):
         return field(s, y)
@@ -265,7 +266,7 @@ _solve_flight = eqx.filter_jit(solve_flight)
 
 
 def simulate(
-    model: Model,
+    model: Model | str,
     values: Mapping[str, float],
     x,
     *,
@@ -278,7 +279,7 @@ def simulate(
 
     **Arguments:**
 
-    - `model`: the model.
+    - `model`: a `Model` or a catalog name.
     - `values`: every coefficient and initial condition by base name (``"C3"``,
       ``"alpha0"``); held coefficients default to their held value.
     - `x`: stations, non-decreasing, ``x >= 0``.
@@ -291,6 +292,9 @@ def simulate(
     **Returns:** ``{name: array}`` for every state and every channel. Raises
     `SimulationError` if the integration fails.
     """
+    from .models import get
+
+    model = get(model)
     x = np.asarray(x, dtype=float)
     constants, profiles = dict(constants or {}), dict(profiles or {})
     values = {**model.held, **values}
@@ -317,7 +321,7 @@ def simulate(
         model,
         integrator,
         jnp.array([values[c] for c in model.coefficients], dtype=float),
-        jnp.array([values[f"{s}0"] for s in model.states], dtype=float),
+        jnp.array([values[name] for name in model.initial_conditions], dtype=float),
         jnp.asarray(x),
         jnp.array([constants[c] for c in model.constants], dtype=float),
         jnp.asarray(knots),

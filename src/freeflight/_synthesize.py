@@ -36,7 +36,7 @@ def synthesize(
     stations,
     length: float | None = None,
     flights: int = 1,
-    noise: float = 0.0,
+    noise: float | Mapping[str, float] = 0.0,
     seed: int = 0,
     constants: Mapping[str, float] | None = None,
     profiles: Mapping[str, object] | None = None,
@@ -58,7 +58,10 @@ def synthesize(
     - `length`: the last station (unit of ``x``: ft or m); needed with a count.
     - `flights`: how many flights; they are named ``sim1``, ``sim2``, ...
     - `noise`: standard deviation of the Gaussian noise added to every measured
-      channel (degrees, as the channels); 0 gives exact data.
+      channel (the channels' units: degrees for angles); 0 gives exact data. A
+      mapping ``{channel: sd}`` gives each channel its own (channels left out: 0),
+      e.g. a spark range's ``{"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1,
+      "psi": 0.1}``.
     - `seed`: seed of the noise (`numpy.random.default_rng`); same seed, same data.
     - `constants`: known per-flight constants, ``{"Ix_Iy": 0.6}``.
     - `profiles`: known profiles, each a callable ``f(x) -> values``, ``(x_knots,
@@ -89,7 +92,7 @@ def synthesize(
         raise ParameterError(f"seed must be a non-negative integer, not {seed!r}")
     names = [f"sim{i + 1}" for i in range(count)]
     overrides = _per_flight(per_flight, names)
-    sd = _noise(noise)
+    sd = _noise(noise, model)
     rng = np.random.default_rng(seed)
     integrator = integrator or EXACT
     out = []
@@ -117,7 +120,8 @@ def synthesize(
         except SimulationError as error:  # name the flight and what it was given
             given_values = ", ".join(f"{k}={_number(v, k):g}" for k, v in parameters.items() if k in model.parameters)
             raise SimulationError(f"synthesize: flight {name} ({given_values}): {error}") from None
-        columns = {c: motion[c] + (rng.normal(0.0, sd, x.size) if sd > 0 else 0.0) for c in model.channel_names}
+        columns = {c: motion[c] + (rng.normal(0.0, sd[c], x.size) if sd[c] > 0 else 0.0)
+                   for c in model.channel_names}
         columns.update({c: np.full(x.size, v) for c, v in columns_constant.items()})
         columns.update(columns_profile)
         out.append(Flight(name, x, columns))
@@ -152,11 +156,20 @@ def _count(flights) -> int:
     return int(flights)
 
 
-def _noise(noise) -> float:
-    sd = _number(noise, "noise")
-    if sd < 0:
-        raise ParameterError(f"noise: a standard deviation must be >= 0, got {sd:g}")
-    return sd
+def _noise(noise, model) -> dict[str, float]:
+    """``{channel: sd}`` of `noise` (one number for every channel, or a mapping)."""
+    if isinstance(noise, Mapping):
+        unknown = sorted(set(noise) - set(model.channel_names))
+        if unknown:
+            raise ParameterError(f"noise: {', '.join(map(repr, unknown))} not a channel of {model.name!r}; "
+                                 f"channels: {', '.join(model.channel_names)}")
+        given = {c: _number(noise.get(c, 0.0), f"noise[{c}]") for c in model.channel_names}
+    else:
+        given = dict.fromkeys(model.channel_names, _number(noise, "noise"))
+    for channel, sd in given.items():
+        if sd < 0:
+            raise ParameterError(f"noise: a standard deviation must be >= 0, got {sd:g} for {channel!r}")
+    return given
 
 
 def _number(value, name) -> float:

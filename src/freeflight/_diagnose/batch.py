@@ -85,7 +85,7 @@ def _padded_member(problem, start, at_least=0):
     extra = padded_size(p, at_least) - p
     member = problem.member(np.concatenate([start, np.zeros(extra)]))
     model, n_flights = problem.model, len(problem.flights)
-    width = (len(model.coefficients) + len(model.states)) * n_flights
+    width = len(model.parameters) * n_flights
     fixed = np.zeros(width)
     fixed[: member.fixed.shape[0]] = member.fixed
 

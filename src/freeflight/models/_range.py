@@ -1,0 +1,111 @@
+"""What the range models (`six-dof`, `point-mass`) share: the frame, the air, the
+drag law and coefficients that vary with Mach number.
+
+Frame (right-handed, fixed to the range): X down range (the independent variable x),
+Y across the range to the right seen from the gun, Z down; gravity ``(0, 0, g)``.
+Units SI: m, s, kg, kg m^2, kg/m^3; angles of the data in degrees.
+
+A coefficient that depends on Mach number is a *Mach law*: its values at knots in
+Mach number, joined by straight lines and continued by the end segments' lines
+outside the knots. Two knots make it linear in Mach. `mach_law_names` names the
+knot values ``CX0_1``, ``CX0_2``, ... of a coefficient ``CX0``; the knots themselves
+are part of the model (`six_dof.build`, `point_mass.build`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import ModelError
+
+#: Standard gravity, m/s^2 (held; fix ``g`` for another value or unit).
+G = 9.80665
+
+#: The known per-shot constants both range models read (columns of the data).
+AIR = ("rho", "sound_speed")
+
+
+def reference_area(diameter):
+    """``pi d^2 / 4``, the reference area of the coefficients."""
+    return math.pi / 4.0 * diameter**2
+
+
+def check_laws(laws: Mapping[str, tuple], coefficients: tuple[str, ...], model: str) -> dict[str, tuple]:
+    """`laws` ``{coefficient: knots in Mach}`` checked: known coefficients, at least
+    two finite, increasing knots each."""
+    checked = {}
+    for name, knots in dict(laws or {}).items():
+        where = f"{model}: Mach law of {name!r}"
+        if name not in coefficients:
+            raise ModelError(f"{where}: not a coefficient; coefficients: {', '.join(coefficients)}")
+        knots = tuple(float(k) for k in np.atleast_1d(knots))
+        if len(knots) < 2 or not all(np.isfinite(knots)) or np.any(np.diff(knots) <= 0):
+            raise ModelError(f"{where}: needs two or more increasing Mach numbers, got {knots}")
+        checked[name] = knots
+    return checked
+
+
+def mach_law_names(name: str, knots: tuple) -> tuple[str, ...]:
+    """The unknowns of a Mach law: the coefficient's values at its knots."""
+    return tuple(f"{name}_{k + 1}" for k in range(len(knots)))
+
+
+def expand(coefficients: tuple[str, ...], laws: Mapping[str, tuple]) -> tuple[str, ...]:
+    """The coefficients with every Mach-law coefficient replaced by its knot values."""
+    out = []
+    for name in coefficients:
+        out.extend(mach_law_names(name, laws[name]) if name in laws else (name,))
+    return tuple(out)
+
+
+def coefficient(coef: Mapping, name: str, mach, laws: Mapping[str, tuple]):
+    """Coefficient `name` at Mach number `mach`: its value, or its Mach law there."""
+    if name not in laws:
+        return coef[name]
+    knots = laws[name]
+    values = [coef[n] for n in mach_law_names(name, knots)]
+    value = values[0] + (values[1] - values[0]) * (mach - knots[0]) / (knots[1] - knots[0])
+    for k in range(1, len(knots) - 1):  # beyond knot k the next segment's line
+        segment = values[k] + (values[k + 1] - values[k]) * (mach - knots[k]) / (knots[k + 1] - knots[k])
+        value = jnp.where(mach > knots[k], segment, value)
+    return value
+
+
+def law_units(units: Mapping[str, str], laws: Mapping[str, tuple]) -> dict[str, str]:
+    """The units with each Mach-law coefficient's unit given to its knot values."""
+    out = dict(units)
+    for name, knots in laws.items():
+        unit = out.pop(name, "")
+        out.update({n: unit for n in mach_law_names(name, knots)})
+    return out
+
+
+def law_description(laws: Mapping[str, tuple]) -> str:
+    if not laws:
+        return ""
+    parts = [f"{name} at Mach {', '.join(f'{k:g}' for k in knots)} ({', '.join(mach_law_names(name, knots))})"
+             for name, knots in laws.items()]
+    return " Mach laws (piecewise linear in Mach): " + "; ".join(parts) + "."
+
+
+def law_name(base: str, laws: Mapping[str, tuple]) -> str:
+    """``six-dof`` or ``six-dof[CX0(M 2,2.5)]``: the catalog name of a variant."""
+    if not laws:
+        return base
+    return base + "[" + ",".join(f"{n}(M {'/'.join(f'{k:g}' for k in ks)})" for n, ks in laws.items()) + "]"
+
+
+def time_of_flight_start(x, t, mass, diameter, rho):
+    """``(t0, u0, CX0)`` from the time of arrival along the range.
+
+    With drag alone the speed decays as ``u = u0 exp(-k x)``, ``k = rho S CX0 /
+    (2 m)``, so ``t = t0 + (exp(k x) - 1) / (k u0) ~ t0 + x / u0 + k x^2 / (2 u0)``:
+    a quadratic fit of t against x gives t0, u0 and k (then CX0)."""
+    c2, c1, c0 = np.polyfit(x, t, 2)
+    u0 = 1.0 / c1
+    k = 2.0 * c2 / c1
+    return float(c0), float(u0), float(2.0 * mass * k / (rho * reference_area(diameter)))
