@@ -357,6 +357,9 @@ def coefficients(result, reference, *, convention: str = "qd/2V"):
         raise ParameterError(f"coefficients: unknown convention {convention!r}; use 'qd/V' or 'qd/2V'")
     factor = CONVENTIONS[convention]
     problem, model = result.problem, result.model
+    if "pitching-moment" in model.roles.values():
+        raise ParameterError(f"coefficients: model {model.name!r} fits the aerodynamic coefficients themselves "
+                             "(Cma, Cmq, ...); read them from result.parameters")
     layout = problem.layout
     flights = list(problem.flights)
     references = _references(reference, [f.name for f in flights])

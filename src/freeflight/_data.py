@@ -662,6 +662,18 @@ def write_flights(
     return write_text(path, text.getvalue(), label=label, inputs=[flights.source], replace=overwrite)
 
 
+def for_model(model, obj) -> Flights:
+    """`as_flights` of `obj`, with every channel in ``model.optional`` that a flight
+    lacks added as a column of NaN (not measured there), so that the fitting code sees
+    every channel of the model on every flight."""
+    flights = as_flights(obj)
+    if not any(c not in f.columns for f in flights for c in model.optional):
+        return flights
+    nan = np.full
+    return Flights([f.with_columns(**{c: nan(f.n_stations, np.nan) for c in model.optional if c not in f.columns})
+                    for f in flights], source=flights.source, sha256=flights.sha256)
+
+
 def as_flights(obj) -> Flights:
     """`obj` as `Flights`: a `Flights`, a `Flight`, an iterable of `Flight`, or what
     `read_flights` reads with its default column names (a path, a pandas DataFrame)."""

@@ -55,6 +55,9 @@ ROLES = (
     "roll-acceleration",  # roll-rate change along the path (p1)
     "bias",  # constant offset of a measured channel
     "density-gradient",  # relative density change per unit distance
+    "pitching-moment",  # pitching-moment slope Cma itself (six-dof; no conversion)
+    "pitch-damping",  # pitch-damping coefficient Cmq + Cm_alpha-dot itself
+    "magnus-moment",  # Magnus-moment coefficient Cnpa itself
     "drag",  # zero-yaw drag or axial force (CX0)
     "yaw-drag",  # axial force growing with the square of the yaw (CX2)
     "normal-force",  # normal force per angle of attack (CNa)
@@ -157,6 +160,12 @@ class Model:
       vector (`six-dof`'s body axis, from two angles). Without it the unknowns
       are the states' initial values ``s0``.
     - `initial_names`: the names of those unknowns (only with `initial`).
+    - `optional`: channels the data may lack altogether (a range that times its
+      stations but photographs no angle); the others must be columns, though any
+      value may be missing at a station.
+    - `check_data`: optional ``check_data(model, flight)`` raising a one-line
+      `DataError` (naming the flight and station) for data the model cannot mean,
+      e.g. times of arrival that decrease down the range.
 
     The functions are traced once when the model is built (`jax.eval_shape` on
     scalar placeholders: no compilation, a few milliseconds): `vector_field`, `observe` and `density_variant` (whose ``coef`` also
@@ -187,6 +196,8 @@ class Model:
     example: Example | None = None
     initial: Callable | None = None
     initial_names: tuple[str, ...] = ()
+    optional: tuple[str, ...] = ()
+    check_data: Callable | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -196,6 +207,7 @@ class Model:
         set_("profiles", tuple(self.profiles))
         set_("unbounded", tuple(self.unbounded))
         set_("initial_names", tuple(self.initial_names))
+        set_("optional", tuple(self.optional))
         if isinstance(self.channels, Mapping):
             set_("channels", _frozen(self.channels))
         else:
@@ -231,6 +243,9 @@ class Model:
                     raise ModelError(f"{where}: channel {channel!r} refers to unknown state {state!r}")
         elif self.observe is None:
             raise ModelError(f"{where}: channels given as names need an observe function")
+        for channel in self.optional:
+            if channel not in self.channel_names:
+                raise ModelError(f"{where}: optional channel {channel!r} is not a channel")
         for state in self.unbounded:
             if state not in self.states:
                 raise ModelError(f"{where}: unbounded state {state!r} is not a state")

@@ -42,7 +42,7 @@ import numpy as np
 from . import _evaluate
 from . import _policy as policy
 from ._blocks import Blocks
-from ._data import Flights, as_flights
+from ._data import Flights, as_flights, for_model
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._evaluate import Evaluation, Member
 from ._interpolate import resolve as resolve_interpolation
@@ -125,7 +125,7 @@ class Problem:
         does not fit the model) and `ParameterError` for unknown or unusable
         parameter names, sigmas or interpolations, or when every unknown is fixed.
         """
-        flights = as_flights(flights)
+        flights = for_model(model, flights)
         interpolation = resolve_interpolation(model, interpolation)
         integrator = integrator or Integrator()
         data = stack_flights(model, flights, interpolation, integrator)

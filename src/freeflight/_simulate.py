@@ -121,6 +121,8 @@ def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, s
         if flight.x[-1] <= 0:
             raise DataError(f"flight {flight.name!r}: all stations at x = 0; nothing to integrate")
         x[i, :n], x[i, n:] = flight.x, flight.x[-1]
+        if model.check_data is not None:
+            model.check_data(model, flight)
         for c, name in enumerate(channels):
             values = _column(model, flight, name, "measured channel")
             given = np.isfinite(values)

@@ -22,7 +22,7 @@ from .. import _corrections
 from .. import _noise
 from .. import _policy as policy
 from .. import _statistics
-from .._data import as_flights
+from .._data import as_flights, for_model
 from .._errors import FreeflightWarning, ParameterError
 from .._evaluate import Evaluation
 from .._problem import magnitude_problem
@@ -141,7 +141,7 @@ def fit_batch(
 
     began = time.perf_counter()
     model = models.get(model)
-    flights = as_flights(flights)
+    flights = for_model(model, flights)
     names = flights.names
     n = len(flights)
     if solver not in policy.SOLVERS:

@@ -11,7 +11,8 @@ Built-ins, one small object each (the name is the finding's ``effect``):
   ``static-cubic`` / ``damping-cubic`` that is held or fixed at 0 (C4, C2 of
   ``pitch-cubic``; K3 of ``rolling-trim``);
 - ``flight-specific``: one flight's own value of a shared coefficient of role
-  ``static`` or ``damping`` (the paper's run 582); target = the flight. With two
+  ``static`` or ``damping`` (the paper's run 582), or of a range model's
+  ``pitching-moment``, ``pitch-damping`` or ``drag`` (a damaged shot); target = the flight. With two
   flights only one of the two equivalent candidates is tried (target: the second);
 - ``channel-bias``: a constant offset ``bias_<channel>`` of one measured channel,
   common to all flights (a misaligned reference); target = the channel;
@@ -301,8 +302,8 @@ class Magnus(_Release):
 
 class FlightSpecific(Extension):
     name = "flight-specific"
-    description = "give one flight its own static or damping coefficient"
-    roles = ("static", "damping")
+    description = "give one flight its own static or damping coefficient (or drag, for a range's shots)"
+    roles = ("static", "damping", "pitching-moment", "pitch-damping", "drag")
 
     def applies(self, problem) -> bool:
         return len(problem.flights) >= 2 and any(r in self.roles for r in problem.model.roles.values())

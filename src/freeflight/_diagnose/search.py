@@ -49,7 +49,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from .._data import as_flights
+from .._data import as_flights, for_model
 from .._errors import FreeflightError, ParameterError
 from .._parameters import split_name
 from .._problem import Problem
@@ -170,7 +170,7 @@ def diagnose(
     if not 0 < alpha < 1:
         raise ValueError(f"diagnose: alpha = {alpha} must lie between 0 and 1")
     model = models.get(model)
-    flights = as_flights(flights)
+    flights = for_model(model, flights)
     chosen = tuple(registry.get(e) for e in (registry.names() if extensions is None else extensions)
                    if e != library.name)
     # The term library runs with the default extensions, or when "term" is named.

@@ -109,3 +109,57 @@ def time_of_flight_start(x, t, mass, diameter, rho):
     u0 = 1.0 / c1
     k = 2.0 * c2 / c1
     return float(c0), float(u0), float(2.0 * mass * k / (rho * reference_area(diameter)))
+
+
+#: Largest |angle| that a shot's pitch and yaw may all stay below before they are taken
+#: for radians: 0.2 deg is two noise sigmas of a spark range's angles (~0.1 deg), so a
+#: motion that small in degrees would not be measurable, while 0.2 rad is 11 deg.
+RADIANS_BELOW = 0.2
+
+
+def check_data(model, flight) -> None:
+    """What a range's data must be (`Model.check_data`), as one-line `DataError`\\ s
+    naming the shot and the station:
+
+    - the known constants positive (mass, inertias, diameter, density, speed of sound);
+    - at least one of the model's channels in the data;
+    - the time of arrival increasing down the range;
+    - no station with a position (y, z) but no time of arrival;
+    - angles in degrees: a shot whose every pitch and yaw lies below `RADIANS_BELOW`
+      in magnitude was given in radians.
+    """
+    from .._errors import DataError
+
+    where = f"shot {flight.name!r}"
+    for name in model.constants:
+        if name in flight.columns:
+            value = np.asarray(flight.columns[name], dtype=float)
+            if np.any(np.isfinite(value) & (value <= 0)):
+                raise DataError(f"{where}: known constant {name!r} must be positive, got {value[value <= 0][0]:g}")
+    present = [c for c in model.channel_names if c in flight.columns]
+    if not present:
+        raise DataError(f"{where}: none of the channels {', '.join(model.channel_names)} of model {model.name!r} "
+                        f"is in the data (columns: {', '.join(flight.columns) or 'none'})")
+    x = flight.x
+    time = np.asarray(flight.columns["t"], dtype=float) if "t" in flight.columns else np.full(len(x), np.nan)
+    timed = np.isfinite(time)
+    for channel in ("y", "z"):
+        if channel in flight.columns:
+            untimed = np.isfinite(np.asarray(flight.columns[channel], dtype=float)) & ~timed
+            if np.any(untimed):
+                station = x[np.argmax(untimed)]
+                raise DataError(f"{where}: station x = {station:g} has a position ({channel}) but no time of "
+                                "arrival t; give its time or leave its position out")
+    order = np.nonzero(timed)[0]
+    falls = np.nonzero(np.diff(time[order]) <= 0)[0]
+    if len(falls):
+        a, b = order[falls[0]], order[falls[0] + 1]
+        raise DataError(f"{where}: time of arrival does not increase down the range: t = {time[b]:g} s at "
+                        f"station x = {x[b]:g}, after t = {time[a]:g} s at x = {x[a]:g}")
+    angles = [np.asarray(flight.columns[c], dtype=float) for c in ("theta", "psi")
+              if c in model.channel_names and c in flight.columns]
+    values = np.concatenate([a[np.isfinite(a)] for a in angles]) if angles else np.zeros(0)
+    if len(values) >= 4 and np.max(np.abs(values)) < RADIANS_BELOW:
+        raise DataError(f"{where}: the angles theta, psi look like radians (every one below {RADIANS_BELOW:g} in "
+                        f"magnitude, largest {np.max(np.abs(values)):.3g}); the model reads degrees: multiply "
+                        "them by 180/pi")

@@ -24,6 +24,7 @@ from . import _range
 COEFFICIENTS = ("CX0", "g")
 STATES = ("t", "y", "z", "u", "v", "w")
 CONSTANTS = ("mass", "diameter") + _range.AIR
+CHANNELS = ("t", "y", "z")
 UNITS = {"CX0": "1", "g": "m/s^2", "t0": "s", "y0": "m", "z0": "m", "u0": "m/s", "v0": "m/s", "w0": "m/s"}
 
 
@@ -94,8 +95,10 @@ def build(laws=None) -> Model:
         states=STATES,
         coefficients=coefficients,
         vector_field=field,
-        channels={"t": "t", "y": "y", "z": "z"},
+        channels={c: c for c in CHANNELS},
         constants=CONSTANTS,
+        optional=CHANNELS,
+        check_data=_range.check_data,
         held={"g": _range.G},
         roles={drag[0]: "drag"},
         start=point_mass_start,

@@ -73,8 +73,10 @@ UNITS = {
     "t": "s", "y": "m", "z": "m", "theta": "deg", "psi": "deg",
 }
 
-ROLES = {"CX0": "drag", "CX2": "yaw-drag", "CNa": "normal-force", "Cma": "static", "Cmq": "damping",
-         "CYpa": "magnus-force", "Cnpa": "magnus", "Clp": "spin-damping"}
+#: The coefficients are the aerodynamic coefficients themselves: roles of their own,
+#: which the conversion of the angular models (static -> Cm_alpha, ...) leaves alone.
+ROLES = {"CX0": "drag", "CX2": "yaw-drag", "CNa": "normal-force", "Cma": "pitching-moment",
+         "Cmq": "pitch-damping", "CYpa": "magnus-force", "Cnpa": "magnus-moment", "Clp": "spin-damping"}
 
 DEG = math.pi / 180.0
 
@@ -171,10 +173,14 @@ def six_dof_start(model, flights, fixed):
 
     - drag, ``t0`` and ``u0`` from a quadratic fit of the time of arrival
       (`_range.time_of_flight_start`);
-    - the angular motion as two rotating modes of ``psi + i theta`` (gravity's turn
-      of the path removed) by a matrix pencil: linear theory's ``phi_f phi_s = M``
-      and ``phi_f + phi_s = -P`` give Cma and the spin, the sum of the damping rates
-      the damping (Cmq), their difference the Magnus moment;
+    - the angular motion as two rotating modes of ``xi = psi + i theta`` (gravity's
+      turn of the path removed): their exponents by a matrix pencil per shot, then
+      the median over the shots (the exponents per unit distance depend on the spin
+      per unit distance and the static moment, which a programme's shots share; the
+      median passes over a shot whose motion is too small for its own pencil); each
+      shot's initial angles and rates from a linear fit at those exponents. Linear
+      theory's ``phi_f phi_s = M`` and ``phi_f + phi_s = -P`` give Cma and the spin,
+      the sum of the damping rates the damping (Cmq, after the normal force's share);
     - the normal force from the swerve: ``y'' = k_N (psi - psi_path)``, ``z'' = g/u^2 -
       k_N (theta - theta_path)``, ``k_N = rho S CNa / (2 m)``, a linear fit of the
       positions against the twice-integrated angles;
@@ -184,9 +190,17 @@ def six_dof_start(model, flights, fixed):
     Shared coefficients are the medians over the shots; a Mach law starts flat at
     that value.
     """
-    shots = [s for s in (_shot_start(f) for f in flights) if s is not None]
+    shots = [s for s in (_guarded(_timed, f) for f in flights) if s is not None]
     if not shots:
         return {}
+    pencils = [s["modes"] for s in shots if s.get("modes") is not None]
+    if pencils:
+        modes = np.median(np.real(pencils), axis=0) + 1j * np.median(np.imag(pencils), axis=0)
+        for shot in shots:
+            if shot.get("angles") is not None:
+                shot.update(_guarded(_angular, shot, modes) or {})
+    for shot in shots:
+        shot.update(_guarded(_swerve, shot) or {})
     start = {}
     for name in ("CX0", "CNa", "Cma", "Cmq"):
         values = [s[name] for s in shots if np.isfinite(s.get(name, np.nan))]
@@ -208,9 +222,11 @@ def _names_of(model, name):
     return tuple(c for c in model.coefficients if c.startswith(name + "_") and c[len(name) + 1:].isdigit())
 
 
-def _shot_start(flight):
+def _guarded(function, *args):
+    """`function(*args)`, or None where the numbers of absurd data fail: one shot's
+    failure leaves the others' estimates."""
     try:
-        return _shot(flight)
+        return function(*args)
     except (ArithmeticError, ValueError, np.linalg.LinAlgError, KeyError):
         return None
 
@@ -223,51 +239,50 @@ def _series(flight, channel):
     return flight.x[given], values[given]
 
 
-def _shot(flight):
-    m, ix, iy, d = (flight.constant(n) for n in ("mass", "Ix", "Iy", "diameter"))
-    rho = flight.constant("rho")
-    area = _range.reference_area(d)
+def _timed(flight):
+    """One shot's time-of-flight start and, where the angles allow, its own pencil's
+    two modes (fast first)."""
     x_t, t = _series(flight, "t")
     if len(x_t) < 4:
         return None
-    t0, u0, cx0 = _range.time_of_flight_start(x_t, t, m, d, rho)
-    out = {"flight": flight.name, "t0": t0, "u0": u0, "CX0": cx0, "v0": 0.0, "w0": 0.0, "y0": 0.0, "z0": 0.0,
-           "p0": 0.0, "theta0": 0.0, "psi0": 0.0, "dtheta0": 0.0, "dpsi0": 0.0}
+    constants = {n: flight.constant(n) for n in ("mass", "Ix", "Iy", "diameter", "rho")}
+    t0, u0, cx0 = _range.time_of_flight_start(x_t, t, constants["mass"], constants["diameter"], constants["rho"])
+    shot = {"flight": flight.name, "flight_data": flight, "k": constants, "t0": t0, "u0": u0, "CX0": cx0,
+            "v0": 0.0, "w0": 0.0, "y0": 0.0, "z0": 0.0, "p0": 0.0, "theta0": 0.0, "psi0": 0.0, "dtheta0": 0.0,
+            "dpsi0": 0.0, "angles": None, "modes": None}
     x_a, theta = _series(flight, "theta")
     x_b, psi = _series(flight, "psi")
     both = np.intersect1d(x_a, x_b)
     if len(both) >= 8:
-        theta = np.interp(both, x_a, theta)
-        psi = np.interp(both, x_b, psi)
-        out.update(_angular(both, theta, psi, u0, m, ix, iy, d, rho, area, cx0))
-    out.update(_swerve(flight, u0, m, rho, area, out))
-    if "Cmq" in out and "CNa" in out:  # the lift's share of the damping rates
-        out["Cmq"] += 2.0 * iy / (rho * area * d**2) * rho * area / (2 * m) * (out["CNa"] - cx0)
-    return out
+        path_turn = _range.G * both / u0**2 / DEG  # gravity turns the path down (deg)
+        xi = np.interp(both, x_b, psi) + 1j * (np.interp(both, x_a, theta) + path_turn)
+        shot["angles"] = (both, xi)
+        exponents = _guarded(matrix_pencil, *_uniform(both, xi), 3)
+        if exponents is not None and np.all(np.isfinite(exponents)):
+            constant = int(np.argmin(np.abs(exponents)))
+            modes = np.array([exponents[j] for j in range(3) if j != constant])
+            shot["modes"] = modes[np.argsort(-np.abs(modes.imag))]
+    return shot
 
 
-def _angular(x, theta, psi, u0, m, ix, iy, d, rho, area, cx0):
-    """Linear theory of the angular motion (McCoy ch. 10, in distance): xi = psi + i
-    theta about the path obeys ``xi'' + (H + i P) xi' - (M - i P T) xi = 0``."""
-    path_turn = _range.G * x / u0**2 / DEG  # gravity turns the path down (deg)
-    xi = psi + 1j * (theta + path_turn)
-    exponents = matrix_pencil(*_uniform(x, xi), 3)
-    constant = int(np.argmin(np.abs(exponents)))
-    modes = np.array([exponents[j] for j in range(3) if j != constant])
-    frequencies = modes.imag  # rad/m
-    dampings = -modes.real  # 1/m, > 0 decaying
-    big_m = float(np.prod(frequencies))  # phi_f phi_s = M
-    big_p = -float(np.sum(frequencies))  # phi_f + phi_s = -P
-    cma = 2.0 * iy * big_m / (rho * area * d)
-    spin = big_p * u0 * iy / ix
-    h_total = float(np.sum(dampings))
-    cmq = -2.0 * iy * h_total / (rho * area * d**2)
+def _angular(shot, modes):
+    """Linear theory of the angular motion (McCoy ch. 10, in distance) at the shared
+    `modes`: Cma, Cmq (moment share), the spin, and the shot's initial angles and rates
+    from the amplitudes of the two modes and a constant."""
+    k, u0 = shot["k"], shot["u0"]
+    iy, ix, d, rho = k["Iy"], k["Ix"], k["diameter"], k["rho"]
+    area = _range.reference_area(d)
+    frequencies, dampings = modes.imag, -modes.real  # rad/m; 1/m, > 0 decaying
+    x, xi = shot["angles"]
     amplitudes = mode_amplitudes(x, xi, np.concatenate([modes, [0.0]]))
     xi0 = amplitudes.sum()
     dxi0 = (amplitudes[:2] * modes).sum()
-    out = {"Cma": cma, "Cmq": cmq, "p0": spin, "psi0": float(xi0.real), "theta0": float(xi0.imag),
-           "dpsi0": float(dxi0.real), "dtheta0": float(dxi0.imag) - _range.G / u0**2 / DEG, "_xi": (amplitudes, modes)}
-    return out
+    cmq_moment = -2.0 * iy * float(np.sum(dampings)) / (rho * area * d**2)
+    return {"Cma": 2.0 * iy * float(np.prod(frequencies)) / (rho * area * d),  # phi_f phi_s = M
+            "p0": -float(np.sum(frequencies)) * u0 * iy / ix,  # phi_f + phi_s = -P
+            "Cmq_moment": cmq_moment, "psi0": float(xi0.real), "theta0": float(xi0.imag),
+            "dpsi0": float(dxi0.real), "dtheta0": float(dxi0.imag) - _range.G / u0**2 / DEG,
+            "xi": (amplitudes, modes)}
 
 
 def _uniform(x, values):
@@ -288,22 +303,23 @@ def _uniform(x, values):
     return uniform - x[0], parts[0] + 1j * parts[1]
 
 
-def _swerve(flight, u0, m, rho, area, out):
+def _swerve(shot):
     """``y0, v0, z0, w0`` and CNa from the positions against the doubly integrated
-    angles of the modal fit (`_angular`)."""
+    angles of the modal fit (`_angular`); then Cmq, the damping rates less the normal
+    force's share ``rho S (CNa - CX0) / (2 m)``."""
+    flight, u0, k = shot["flight_data"], shot["u0"], shot["k"]
+    m, rho, area = k["mass"], k["rho"], _range.reference_area(k["diameter"])
     found = {}
     x_y, y = _series(flight, "y")
     x_z, z = _series(flight, "z")
-    modal = out.pop("_xi", None)
+    modal = shot.get("xi")
 
     def double_integral(x, component):
         if modal is None:
             return np.zeros_like(x)
         amplitudes, modes = modal
-        nonzero = np.abs(modes) > 0
-        # integral twice from 0 of sum a_j exp(l_j x), the oscillating modes only (the mean is the path)
-        terms = [a * (np.exp(l * x) - 1.0 - l * x) / l**2 for a, l in zip(amplitudes[:2][nonzero], modes[nonzero])]
-        value = np.sum(terms, axis=0) if terms else np.zeros_like(x)
+        # twice integrated from 0: sum a_j exp(l_j x) over the oscillating modes (the mean is the path)
+        value = np.sum([a * (np.exp(l * x) - 1.0 - l * x) / l**2 for a, l in zip(amplitudes[:2], modes)], axis=0)
         return (value.real if component == "y" else value.imag) * DEG
 
     rows, targets = [], []
@@ -327,6 +343,10 @@ def _swerve(flight, u0, m, rho, area, out):
     found.update({"y0": solution[0], "v0": solution[1] * u0, "z0": solution[2], "w0": solution[3] * u0})
     if used[4] and modal is not None:
         found["CNa"] = float(2.0 * m * solution[4] / (rho * area))
+        if "Cmq_moment" in shot:  # the lift's share of the damping rates
+            found["Cmq"] = shot["Cmq_moment"] + k["Iy"] / (m * k["diameter"] ** 2) * (found["CNa"] - shot["CX0"])
+    elif "Cmq_moment" in shot:
+        found["Cmq"] = shot["Cmq_moment"]
     return found
 
 
@@ -350,6 +370,8 @@ def build(laws=None) -> Model:
         channels=CHANNELS,
         observe=observe,
         constants=CONSTANTS,
+        optional=CHANNELS,
+        check_data=_range.check_data,
         held={"g": _range.G},
         roles=roles,
         start=six_dof_start,

@@ -1,0 +1,70 @@
+"""Bad input to the range models (`six-dof`, `point-mass`): one-line errors naming
+the shot and the station; missing channels are allowed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import freeflight as ff
+from freeflight.models import six_dof
+
+NOISE = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1}
+
+
+@pytest.fixture(scope="module")
+def shot():
+    example = six_dof.EXAMPLE
+    return ff.synthesize("six-dof", example.values, stations=20, length=100.0, first=2.0,
+                         constants=dict(example.constants), noise=NOISE)[0].replace(name="shot7")
+
+
+def _fit(flight):
+    return ff.fit("six-dof", [flight], noise=NOISE, max_iterations=1)
+
+
+def _changed(flight, column, index, value):
+    values = np.array(flight.columns[column], dtype=float)
+    values[index] = value
+    return flight.with_columns(**{column: values})
+
+
+def test_missing_constant_names_the_shot_and_the_constant(shot):
+    columns = {k: v for k, v in shot.columns.items() if k != "Iy"}
+    with pytest.raises(ff.DataError, match=r"shot7.*'Iy'"):
+        _fit(shot.replace(columns=columns))
+
+
+def test_time_of_arrival_that_decreases_names_the_station(shot):
+    bad = _changed(shot, "t", 9, shot.columns["t"][7])
+    with pytest.raises(ff.DataError, match=r"shot 'shot7': time of arrival does not increase.*x = 4[0-9.]+") as error:
+        _fit(bad)
+    assert "\n" not in str(error.value)
+
+
+def test_angles_in_radians_are_detected(shot):
+    radians = shot.with_columns(theta=np.radians(shot.columns["theta"]), psi=np.radians(shot.columns["psi"]))
+    with pytest.raises(ff.DataError, match=r"shot 'shot7': the angles theta, psi look like radians"):
+        _fit(radians)
+
+
+def test_position_without_time_names_the_station(shot):
+    bad = _changed(shot, "t", 4, np.nan)
+    with pytest.raises(ff.DataError, match=rf"station x = {shot.x[4]:g} has a position \(y\) but no time"):
+        _fit(bad)
+
+
+def test_non_positive_constant(shot):
+    with pytest.raises(ff.DataError, match=r"shot 'shot7': known constant 'mass' must be positive"):
+        _fit(shot.with_columns(mass=0.0))
+
+
+def test_channels_may_be_missing_at_stations_and_altogether(shot):
+    """A station without angles, and a range that photographs no angle at all (time
+    and position only): both fit."""
+    gaps = _changed(_changed(shot, "theta", 5, np.nan), "psi", 6, np.nan)
+    assert _fit(gaps).n_observations == 5 * 20 - 2
+    columns = {k: v for k, v in shot.columns.items() if k not in ("theta", "psi")}
+    positions_only = ff.fit("point-mass", [shot.replace(columns=columns)], noise={"t": 1e-6, "y": 5e-4, "z": 5e-4},
+                            max_iterations=1)
+    assert positions_only.n_observations == 3 * 20

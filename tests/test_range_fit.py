@@ -1,0 +1,105 @@
+"""Five-shot spark-range programmes fitted with `six-dof` at the noise of spark ranges
+(time 1 us, position 0.5 mm, angles 0.1 deg; 50 stations over 150 m), from the data
+alone; Mach laws across shots launched at different speeds.
+
+The issue's measures (CX0 within 0.5%, Cma within 1%, Cmq + Cm_alpha-dot within 10%;
+every coefficient within its standard-error bands) are measured over 40 seeds by
+benchmarks/range_programme.py (numbers in the README); here three seeds, each checked
+against the same bounds."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import freeflight as ff
+from freeflight.models import point_mass, six_dof
+
+NOISE = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1}
+COEFFICIENTS = ("CX0", "CX2", "CNa", "Cma", "Cmq", "CYpa", "Cnpa", "Clp")
+
+
+def programme(seed, shots=5, values=six_dof.TRUTH, speeds=None, model="six-dof"):
+    """Shots of one projectile: launch speeds, angles, rates and spins scattered as a
+    gun scatters them (the spin follows the speed: one twist)."""
+    rng = np.random.default_rng(1000 + seed)
+    per = []
+    for k in range(shots):
+        u0 = (speeds[k] if speeds is not None else 920.0) + rng.uniform(-20, 20)
+        per.append({"u0": u0, "theta0": rng.uniform(-3, 3), "psi0": rng.uniform(-3, 3),
+                    "dtheta0": rng.uniform(-0.15, 0.15), "dpsi0": rng.uniform(-0.15, 0.15),
+                    "p0": 12000.0 * u0 / 920.0 + rng.uniform(-300, 300), "v0": rng.uniform(-1, 1),
+                    "w0": rng.uniform(-1, 1), "t0": rng.uniform(0, 2e-3), "y0": rng.uniform(-5e-3, 5e-3),
+                    "z0": rng.uniform(-5e-3, 5e-3)})
+    model = ff.models.get(model)
+    per = [{k: v for k, v in shot.items() if k in model.parameters} for shot in per]
+    return ff.synthesize(model, values, stations=50, length=150.0, first=2.0, flights=shots,
+                         constants={k: six_dof.SHELL[k] for k in model.constants}, noise=_noise(model), seed=seed,
+                         per_flight=per)
+
+
+def _noise(model):
+    return {c: NOISE[c] for c in ff.models.get(model).channel_names}
+
+
+def _fit(model, flights):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ff.IdentifiabilityWarning)
+        return ff.fit(model, flights, noise=_noise(model))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    return _fit("six-dof", programme(0))
+
+
+@pytest.mark.parametrize("seed", [0, 7, 23])
+def test_five_shot_programme_recovers_the_coefficients(seed, fitted):
+    result = fitted if seed == 0 else _fit("six-dof", programme(seed))
+    assert result.converged, result.message
+    assert 0.85 < result.sd < 1.15  # normalised: the noise is known
+    value = {n: result.parameters[n].value for n in COEFFICIENTS}
+    truth = six_dof.TRUTH
+    assert abs(value["CX0"] / truth["CX0"] - 1) < 0.005
+    assert abs(value["Cma"] / truth["Cma"] - 1) < 0.01
+    assert abs(value["Cmq"] / truth["Cmq"] - 1) < 0.10
+    for name in COEFFICIENTS:
+        z = (value[name] - truth[name]) / result.parameters[name].stderr
+        assert abs(z) < 3.5, (name, value[name], truth[name], z)
+
+
+def test_drag_linear_in_mach_across_launch_speeds():
+    """Shots at Mach 2.1 to 2.9 whose drag falls with Mach: the two-knot law recovers
+    both knot values; the constant-drag model leaves the time residuals structured."""
+    law = {"CX0": (2.2, 2.8)}
+    model = point_mass.build(law)
+    truth = {"CX0_1": 0.34, "CX0_2": 0.29, "t0": 0.0, "y0": 0.0, "z0": 0.0, "u0": 900.0, "v0": 0.0, "w0": 0.0}
+    speeds = [714.0, 800.0, 880.0, 950.0, 986.0]  # Mach 2.1 .. 2.9 at 340 m/s
+    flights = programme(3, values=truth, speeds=speeds, model=model)
+    result = _fit(model, flights)
+    assert result.converged, result.message
+    for name in ("CX0_1", "CX0_2"):
+        parameter = result.parameters[name]
+        assert abs(parameter.value - truth[name]) < 3.5 * parameter.stderr, (name, parameter.value)
+        assert abs(parameter.value / truth[name] - 1) < 0.01
+    constant = _fit("point-mass", flights)
+    assert constant.sd > 3 * result.sd  # one drag for all speeds does not fit the times
+
+
+def test_mach_law_models_name_their_knots():
+    model = six_dof.build({"Cma": (2.0, 2.5, 3.0)})
+    assert model.name == "six-dof[Cma(M 2/2.5/3)]"
+    assert ("Cma_1", "Cma_2", "Cma_3") == tuple(c for c in model.coefficients if c.startswith("Cma"))
+    assert model.units["Cma_2"] == "1/rad"
+    with pytest.raises(ff.ModelError, match="needs two or more increasing Mach numbers"):
+        six_dof.build({"Cma": (2.5,)})
+    with pytest.raises(ff.ModelError, match="not a coefficient"):
+        six_dof.build({"Cq": (2.0, 3.0)})
+
+
+def test_coefficient_conversion_refuses_models_of_aerodynamic_coefficients(fitted):
+    reference = ff.Reference(rho=1.2, S=np.pi * 0.02**2 / 4, d=0.02, Iy=6e-5)
+    with pytest.raises(ff.ParameterError, match="fits the aerodynamic coefficients themselves"):
+        fitted.coefficients(reference)
