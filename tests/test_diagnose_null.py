@@ -40,7 +40,8 @@ def test_at_most_five_percent_false_findings(null_diagnoses):
     for d in null_diagnoses:
         assert d.base.converged
         assert d.final is d.base if not d.findings else True
-        assert len([f for f in d.candidates[0] if f.effect != "term"]) == 8  # and library terms where flagged
+        # and library terms where flagged, a station's offset where the station check points at one
+        assert len([f for f in d.candidates[0] if f.effect not in ("term", "station-offset")]) == 8
 
 
 def test_candidate_p_values_are_calibrated(null_diagnoses):
@@ -57,7 +58,8 @@ def test_residual_checks_rarely_flag_a_correct_model(null_diagnoses):
     flagged = [seed for seed, d in zip(SEEDS, null_diagnoses) if d.flagged]
     assert len(flagged) <= 0.10 * len(SEEDS), [c.text for s in flagged for c in null_diagnoses[s].flagged]
     names = {c.name for c in null_diagnoses[0].checks}
-    assert names == {"sd", "bias", "runs", "ljung-box", "phase-drift", "period-drift", "amplitude"}
+    assert names == {"sd", "bias", "runs", "ljung-box", "phase-drift", "period-drift", "amplitude", "outlier",
+                     "station"}
 
 
 def test_holdout_is_measured_and_json_is_clean(null_diagnoses):

@@ -163,6 +163,11 @@ class Model:
     - `optional`: channels the data may lack altogether (a range that times its
       stations but photographs no angle); the others must be columns, though any
       value may be missing at a station.
+    - `mach_variant`: optional ``mach_variant(coefficient, reference) -> Model``:
+      this model with `coefficient` changing linearly with Mach number about the
+      `reference` Mach number, its slope a new unknown ``<coefficient>_M`` (equal to
+      this model at slope 0); diagnosis tries it across shots launched at different
+      speeds (`six-dof`, `point-mass`).
     - `check_data`: optional ``check_data(model, flight)`` raising a one-line
       `DataError` (naming the flight and station) for data the model cannot mean,
       e.g. times of arrival that decrease down the range.
@@ -198,6 +203,7 @@ class Model:
     initial_names: tuple[str, ...] = ()
     optional: tuple[str, ...] = ()
     check_data: Callable | None = None
+    mach_variant: Callable | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731

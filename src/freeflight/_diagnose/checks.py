@@ -26,6 +26,14 @@ specified model flags nothing in all but a fraction alpha of data sets.
 - ``roll-frequency`` (models with a roll rate): residual content at the roll angle
   phi(x) = p x (+ p1 x^2 / 2): regression on cos phi, sin phi, F-test with 2 degrees
   of freedom.
+- ``outlier``: the largest whitened residual against a robust scale of the others
+  (1.4826 x their median absolute deviation), Sidak-corrected over the stations: a
+  gross error at one station (a misread film, a timer fault).
+- ``station`` (one per channel, flights that share stations): at every station
+  measured on three or more flights, the mean of the flights' residuals there, each
+  divided by its flight's robust scale, times sqrt(flights); the largest of them,
+  Sidak-corrected over the stations: an offset that one station puts on every flight
+  (a station's survey or timing error), which no per-flight check sees.
 
 The slope f' comes from the fitted motion integrated on a fine grid (`FitResult.predict`).
 
@@ -84,13 +92,85 @@ def residual_checks(result, alpha: float = 0.01) -> tuple[Check, ...]:
                           _period_drift(x, r, slope_at, where),
                           _amplitude(fitted, e, slope_at, dense, slope, where)]
             found.append(_roll_frequency(result, flight.name, x, r, where))
+            found.append(_outlier(x, e, where))
             raw += [(c[0], flight.name, channel, *c[1:]) for c in found if c is not None]
+    for channel in result.model.channel_names:
+        check = station_offset(result, channel)
+        if check is not None:
+            raw.append((check[0], ALL_FLIGHTS, channel, *check[1:4]))
     bound = alpha / max(len(raw), 1)
     return tuple(
         Check(name, flight, channel, float(statistic), float(p), bool(p < bound),
               text + ("" if p >= bound else " (flagged)"))
         for name, flight, channel, statistic, p, text in raw
     )
+
+
+#: The `Check.flight` of a check over every flight (``station``).
+ALL_FLIGHTS = "all flights"
+#: Fewest flights measured at a station for the ``station`` check to use it.
+STATION_FLIGHTS = 3
+
+
+def _robust_scale(r) -> float:
+    """The RMS of `r` without its gross errors (beyond 3.5 x 1.4826 x the median
+    absolute deviation): as efficient as the RMS for Gaussian noise (the MAD alone,
+    of 20 residuals, scatters by ~27% and made these checks flag noise), and blind to
+    the one station a check looks for."""
+    mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    kept = r[np.abs(r - np.median(r)) <= 3.5 * mad] if mad > 0 else r
+    return float(np.sqrt(np.mean(kept**2))) if kept.size else 0.0
+
+
+def _sidak(p_one: float, count: int) -> float:
+    """``1 - (1 - p_one)^count``, accurate for small `p_one`."""
+    return float(-np.expm1(count * np.log1p(-min(p_one, 1.0 - 1e-16))))
+
+
+def _outlier(x, e, where):
+    if e.size < MIN_STATIONS:
+        return None
+    scale = _robust_scale(e)
+    if not scale > 0:
+        return None
+    deviation = np.abs(e) / scale
+    k = int(np.argmax(deviation))
+    m = float(deviation[k])
+    p = _sidak(2.0 * t_sf(m, e.size - 1), e.size)  # the scale is estimated: Student's t
+    return ("outlier", m, p, f"{where}: station x = {x[k]:.4g} lies {m:.3g} sds from the fit (p = {_p(p)})"
+            f"{': a gross error at one station (a reading, timing or survey error)' if p < 0.01 else ''}")
+
+
+def station_offset(result, channel):
+    """``(name, statistic, p, text, x, mean, stations)`` of the ``station`` check of
+    `channel` (module docstring), or None where fewer than `STATION_FLIGHTS` flights
+    share a station. ``mean`` is the mean residual at station ``x`` in the channel's
+    unit, ``stations`` the number of shared stations looked at."""
+    by_station: dict[float, list] = {}
+    dof = 0
+    for flight in result.flights:
+        values = np.asarray(result.residuals[flight.name][channel], dtype=float)
+        measured = np.isfinite(values)
+        if measured.sum() < MIN_STATIONS:
+            continue
+        scale = _robust_scale(values[measured])
+        if not scale > 0:
+            continue
+        dof += int(measured.sum()) - 1
+        for x, r in zip(np.asarray(flight.x)[measured], values[measured]):
+            by_station.setdefault(float(x), []).append((r / scale, r))
+    shared = {x: v for x, v in by_station.items() if len(v) >= STATION_FLIGHTS}
+    if not shared:
+        return None
+    scores = {x: abs(np.mean([z for z, _ in v])) * math.sqrt(len(v)) for x, v in shared.items()}
+    x = max(scores, key=scores.get)
+    m = float(scores[x])
+    p = _sidak(2.0 * t_sf(m, max(dof, 1)), len(shared))
+    mean = float(np.mean([r for _, r in shared[x]]))
+    text = (f"{channel} at station x = {x:.4g}: the residuals of the {len(shared[x])} flights measured there share "
+            f"an offset of {mean:+.3g} (z = {m:.3g} over {len(shared)} shared stations, p = {_p(p)})"
+            f"{': a survey or timing error of that station' if p < 0.01 else ''}")
+    return ("station", m, p, text, x, mean, len(shared))
 
 
 def whitened_residuals(result) -> dict:
@@ -329,8 +409,9 @@ def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
     out = []
     for check in residual_checks(result, alpha) if checks is None else checks:
         if check.flagged:
-            out.append(f"structure remains that no candidate explains: {check.text.replace(' (flagged)', '')}; "
-                       f"{_where_along(result, check.flight, check.channel)}")
+            where = "" if check.flight == ALL_FLIGHTS else f"; {_where_along(result, check.flight, check.channel)}"
+            out.append(f"structure remains that no candidate explains: {check.text.replace(' (flagged)', '')}"
+                       f"{where}")
     for channel, (order, lag1) in result.residual_model.items():
         if order > 0:
             out.append(f"the residuals of the final fit are autocorrelated along the stations in {channel} "

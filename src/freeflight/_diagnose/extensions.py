@@ -22,6 +22,12 @@ Built-ins, one small object each (the name is the finding's ``effect``):
   of ``rolling-trim``) held at 0;
 - ``trim``: free the trim coefficients (role ``trim``) when all are fixed at 0;
 - ``magnus``: free a Magnus coefficient (role ``magnus``) held at 0.
+- ``mach-dependence``: a drag or pitching moment of a range model changing linearly
+  with Mach number (`Model.mach_variant`), where the shots' launch Mach numbers span
+  at least `MACH_SPREAD`;
+- ``station-offset``: an offset of one channel at one station, common to every flight
+  measured there (a station's survey or timing error), where the ``station`` residual
+  check points at one (`checks.station_offset`).
 
 Add one with `register` (see docs/diagnosis.md)::
 
@@ -39,7 +45,10 @@ import math
 import types
 from collections.abc import Mapping
 
+import numpy as np
+
 from .._errors import ModelError
+from .checks import STATION_FLIGHTS, station_offset
 from .variants import GRADIENT, bias_name, density_variant, extended
 
 
@@ -60,6 +69,9 @@ class Candidate:
     - `fix`: further ``{name: value}`` to hold.
     - `guess`: starting values for new unknowns, by name.
     - `label`: a short name for tables (``"C3[run582]"``).
+    - `screened`: how many candidates this one was chosen from (a screen that
+      proposes the best of N, e.g. the station with the largest offset of N): the
+      correction for multiple tests counts N.
     """
 
     target: str | None = None
@@ -69,6 +81,7 @@ class Candidate:
     fix: Mapping[str, float] = dataclasses.field(default_factory=dict)
     guess: Mapping[str, float] = dataclasses.field(default_factory=dict)
     label: str = ""
+    screened: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "free", _names(self.free))
@@ -409,7 +422,155 @@ class DensityVariation(Extension):
                 "the range that the data carry no profile of")
 
 
+class StationOffset(Extension):
+    name = "station-offset"
+    description = "an offset of one channel at one station, common to every flight (a station's survey or timing error)"
+
+    def applies(self, problem) -> bool:
+        return len(problem.flights) >= STATION_FLIGHTS
+
+    def candidates(self, result):
+        channels = result.model.channel_names
+        found = []
+        for channel in channels:
+            check = station_offset(result, channel)
+            if check is None or check[2] >= STATION_CANDIDATE_P / len(channels):
+                continue
+            x, mean = check[4], check[5]
+            model, name = station_offset_model(result.model, channel, x)
+            if name in result.problem.layout.free:
+                continue
+            found.append(Candidate(target=channel, model=model, free=(name,), guess={name: mean},
+                                   label=f"{channel} at x = {x:.4g}", screened=check[6]))
+        return found
+
+    def describe(self, before, after, target):
+        added = [n for n in added_names(before, after) if n in after.parameters]
+        if not added:
+            return super().describe(before, after, target)
+        value, stderr = _estimate(after, added[0])
+        x = _STATION_OF[added[0]]
+        unit = after.model.units.get(added[0], "")
+        return (f"station x = {x:.4g} puts an offset of {value:+.3g} ± {stderr:.2g}{' ' + unit if unit else ''} on "
+                f"{target} of every flight measured there: a survey or timing error of that station")
+
+
+class MachDependence(Extension):
+    name = "mach-dependence"
+    description = "a drag or pitching moment that changes with Mach number across shots launched at different speeds"
+    roles = ("drag", "pitching-moment")
+
+    def applies(self, problem) -> bool:
+        return problem.model.mach_variant is not None and "sound_speed" in problem.model.constants
+
+    def candidates(self, result):
+        model = result.model
+        if model.mach_variant is None:
+            return []
+        machs = _launch_machs(result)
+        if len(machs) < 2 or np.ptp(machs) < MACH_SPREAD:
+            return []
+        reference = round(float(np.mean(machs)), 2)
+        found = []
+        for coefficient, role in model.roles.items():
+            if role not in self.roles or coefficient not in result.problem.layout.free:
+                continue
+            variant = _mach_variant(model, coefficient, reference)
+            slope = f"{coefficient}_M"
+            if slope not in variant.coefficients or slope in model.coefficients:
+                continue
+            found.append(Candidate(target=coefficient, model=variant, guess={slope: 0.0}, label=slope))
+        return found
+
+    def describe(self, before, after, target):
+        added = [n for n in added_names(before, after) if n in after.parameters]
+        if not added:
+            return super().describe(before, after, target)
+        value, stderr = _estimate(after, added[0])
+        machs = _launch_machs(after)
+        base = after.parameters[target].value
+        reference = _MACH_REFERENCE.get(after.model, math.nan)
+        low, high = float(np.min(machs)), float(np.max(machs))
+        return (f"{target} changes with Mach number: {value:+.3g} ± {stderr:.2g} per unit Mach about Mach "
+                f"{reference:g} ({target} = {base + value * (low - reference):.4g} at Mach {low:.3g}, "
+                f"{base + value * (high - reference):.4g} at Mach {high:.3g}, the shots' launch speeds); fit a Mach "
+                f"law (`build({{'{target}': (knots in Mach)}})`) across the programme")
+
+
+#: Launch Mach numbers of the shots must span at least this for `MachDependence` to try.
+MACH_SPREAD = 0.1
+_MACH_VARIANTS: dict = {}  # (model, coefficient, reference) -> variant: one compile each
+_MACH_REFERENCE: dict = {}  # variant -> its reference Mach number
+
+
+def _mach_variant(model, coefficient, reference):
+    key = (model, coefficient, reference)
+    if key not in _MACH_VARIANTS:
+        _MACH_VARIANTS[key] = model.mach_variant(coefficient, reference)
+        _MACH_REFERENCE[_MACH_VARIANTS[key]] = reference
+    return _MACH_VARIANTS[key]
+
+
+def _launch_machs(result):
+    """Each shot's launch Mach number: its fitted ``u0`` over its ``sound_speed``."""
+    machs = []
+    for flight in result.flights:
+        name = result.problem.layout.name_used("u0", flight.name)
+        if name in result.parameters and "sound_speed" in flight.columns:
+            machs.append(result.parameters[name].value / flight.constant("sound_speed"))
+    return np.array(machs, dtype=float)
+
+
+#: A channel's station check must reach p < this / (number of channels) before
+#: `StationOffset` proposes a candidate (the rule then judges it as any other, its
+#: Bonferroni count including every station looked at). Far below alpha because the
+#: check reads fitted residuals, which can make a chance offset look stronger than
+#: the raw data do: measured on white noise of four flights, a common offset of 3.4
+#: standard errors of their mean at one of 24 stations (p = 0.017 over the stations,
+#: raw) read 3.9 after the fit (p = 0.003) and passed the F-test. Real station
+#: errors are gross: a late timer of 20 us at 1 us noise gives p ~ 1e-275.
+STATION_CANDIDATE_P = 1e-4
+_STATION_MODELS: dict = {}  # (model, channel, x) -> (model with the offset, its name): one compile each
+_STATION_OF: dict = {}  # offset name -> station x
+
+
+def station_offset_model(model, channel: str, x: float):
+    """`model` with a coefficient, held at 0, added to `channel` at the station `x`
+    alone: ``(model, coefficient name)``, built once per (model, channel, station)."""
+    key = (model, channel, float(x))
+    if key in _STATION_MODELS:
+        return _STATION_MODELS[key]
+    import jax.numpy as jnp
+
+    taken = set(model.coefficients) | set(model.initial_conditions) | set(model.inputs) | set(model.states)
+    index = 1
+    while f"offset_{channel}_{index}" in taken:
+        index += 1
+    name = f"offset_{channel}_{index}"
+    tolerance = 1e-9 * max(1.0, abs(float(x)))
+
+    def observe(at, state, coef, inputs):
+        observed = dict(model.observation(at, state, coef, inputs))
+        observed[channel] = observed[channel] + jnp.where(jnp.abs(at - x) <= tolerance, coef[name], 0.0)
+        return observed
+
+    def start(_, flights, fixed):
+        return model.start(model, flights, fixed) if model.start is not None else {}
+
+    from .._model import channel_unit
+
+    built = model.replace(
+        name=f"{model.name}+{name}", coefficients=model.coefficients + (name,), channels=model.channel_names,
+        observe=observe, held={**model.held, name: 0.0}, roles={**model.roles, name: "bias"},
+        start=start if model.start is not None else None, batch_start=None, density_variant=None,
+        mach_variant=None, units={**model.units, name: channel_unit(model, channel)},
+        description=f"{model.name} with {name}, an offset of {channel} at x = {x:g}. " + model.description)
+    _STATION_MODELS[key] = (built, name)
+    _STATION_OF[name] = float(x)
+    return built, name
+
+
 for _extension in (NonlinearStatic(), NonlinearDamping(), FlightSpecific(), ChannelBias(), DensityVariation(),
-                   RollAcceleration(), Trim(), Magnus()):
+                   RollAcceleration(), Trim(), Magnus(), StationOffset(), MachDependence()):
     register(_extension)
 

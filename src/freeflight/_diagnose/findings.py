@@ -45,8 +45,9 @@ class Check:
     """One residual check of one flight and channel.
 
     - `name`: ``"sd"``, ``"bias"``, ``"runs"``, ``"ljung-box"``, ``"phase-drift"``,
-      ``"period-drift"``, ``"amplitude"`` or ``"roll-frequency"``;
-    - `flight`, `channel`: where;
+      ``"period-drift"``, ``"amplitude"``, ``"roll-frequency"``, ``"outlier"`` or
+      ``"station"``;
+    - `flight`, `channel`: where (``"all flights"`` for ``station``);
     - `statistic`: the test statistic (see `text`), `p_value` its p-value under "the
       residuals are independent noise of one size";
     - `flagged`: ``p_value < alpha / (number of checks)`` (Bonferroni over all checks);

@@ -294,7 +294,8 @@ def _round(usable, spec, current, flights, integrator, folds, alpha, progress, r
     # the library's refits over every term screened (so a round's family-wise level
     # is at most alpha for each of the two).
     from_library = sum(1 for extension, *_ in prepared if extension is library)
-    m_registered, m_library = max(total - from_library, 1) + set_aside, from_library + screened
+    registered = sum(candidate.screened for extension, candidate, *_ in prepared if extension is not library)
+    m_registered, m_library = max(registered, 1) + set_aside, from_library + screened
     results = []
     for extension, candidate, new_spec, index, null in prepared:
         refit = refits[index] if index is not None else Refit(None, error=null)

@@ -94,6 +94,7 @@ def extended(model: Model) -> Model:
         start=start if model.start is not None else None,
         batch_start=None,
         density_variant=None,
+        mach_variant=None,
         units=units,
         description=(f"{model.name} with diagnosis extensions held at 0 unless freed: "
                      f"{', '.join(extras) or 'none'}. " + model.description),

@@ -9,7 +9,10 @@ A coefficient that depends on Mach number is a *Mach law*: its values at knots i
 Mach number, joined by straight lines and continued by the end segments' lines
 outside the knots. Two knots make it linear in Mach. `mach_law_names` names the
 knot values ``CX0_1``, ``CX0_2``, ... of a coefficient ``CX0``; the knots themselves
-are part of the model (`six_dof.build`, `point_mass.build`).
+are part of the model (`six_dof.build`, `point_mass.build`). A `MachSlope` law keeps
+the coefficient and adds its slope per unit Mach about a reference Mach number,
+``CX0 + CX0_M (M - M_ref)``: the form diagnosis tries (the model with the slope at 0
+is the model without it).
 """
 
 from __future__ import annotations
@@ -34,14 +37,41 @@ def reference_area(diameter):
     return math.pi / 4.0 * diameter**2
 
 
+class MachSlope:
+    """A Mach law ``c + c_M (M - reference)``: the coefficient at the `reference` Mach
+    number and its slope ``c_M`` per unit Mach (a new unknown)."""
+
+    def __init__(self, reference: float):
+        self.reference = float(reference)
+        if not np.isfinite(self.reference):
+            raise ModelError(f"MachSlope: reference Mach number must be finite, got {reference!r}")
+
+    def __eq__(self, other):
+        return isinstance(other, MachSlope) and other.reference == self.reference
+
+    def __hash__(self):
+        return hash(("MachSlope", self.reference))
+
+    def __repr__(self):
+        return f"MachSlope({self.reference:g})"
+
+
+def slope_name(name: str) -> str:
+    """The slope per unit Mach of coefficient `name` in a `MachSlope` law: ``CX0_M``."""
+    return f"{name}_M"
+
+
 def check_laws(laws: Mapping[str, tuple], coefficients: tuple[str, ...], model: str) -> dict[str, tuple]:
-    """`laws` ``{coefficient: knots in Mach}`` checked: known coefficients, at least
-    two finite, increasing knots each."""
+    """`laws` ``{coefficient: knots in Mach, or a MachSlope}`` checked: known
+    coefficients, at least two finite, increasing knots each."""
     checked = {}
     for name, knots in dict(laws or {}).items():
         where = f"{model}: Mach law of {name!r}"
         if name not in coefficients:
             raise ModelError(f"{where}: not a coefficient; coefficients: {', '.join(coefficients)}")
+        if isinstance(knots, MachSlope):
+            checked[name] = knots
+            continue
         knots = tuple(float(k) for k in np.atleast_1d(knots))
         if len(knots) < 2 or not all(np.isfinite(knots)) or np.any(np.diff(knots) <= 0):
             raise ModelError(f"{where}: needs two or more increasing Mach numbers, got {knots}")
@@ -49,8 +79,11 @@ def check_laws(laws: Mapping[str, tuple], coefficients: tuple[str, ...], model: 
     return checked
 
 
-def mach_law_names(name: str, knots: tuple) -> tuple[str, ...]:
-    """The unknowns of a Mach law: the coefficient's values at its knots."""
+def mach_law_names(name: str, knots) -> tuple[str, ...]:
+    """The unknowns of a Mach law: the coefficient's values at its knots (or, for a
+    `MachSlope`, the coefficient and its slope)."""
+    if isinstance(knots, MachSlope):
+        return (name, slope_name(name))
     return tuple(f"{name}_{k + 1}" for k in range(len(knots)))
 
 
@@ -67,6 +100,8 @@ def coefficient(coef: Mapping, name: str, mach, laws: Mapping[str, tuple]):
     if name not in laws:
         return coef[name]
     knots = laws[name]
+    if isinstance(knots, MachSlope):
+        return coef[name] + coef[slope_name(name)] * (mach - knots.reference)
     values = [coef[n] for n in mach_law_names(name, knots)]
     value = values[0] + (values[1] - values[0]) * (mach - knots[0]) / (knots[1] - knots[0])
     for k in range(1, len(knots) - 1):  # beyond knot k the next segment's line
@@ -81,14 +116,21 @@ def law_units(units: Mapping[str, str], laws: Mapping[str, tuple]) -> dict[str, 
     for name, knots in laws.items():
         unit = out.pop(name, "")
         out.update({n: unit for n in mach_law_names(name, knots)})
+        if isinstance(knots, MachSlope):
+            out[slope_name(name)] = f"{unit} per Mach" if unit not in ("", "1") else "per Mach"
     return out
+
+
+def _law_text(name, knots) -> str:
+    if isinstance(knots, MachSlope):
+        return f"{name} + {slope_name(name)} (M - {knots.reference:g})"
+    return f"{name} at Mach {', '.join(f'{k:g}' for k in knots)} ({', '.join(mach_law_names(name, knots))})"
 
 
 def law_description(laws: Mapping[str, tuple]) -> str:
     if not laws:
         return ""
-    parts = [f"{name} at Mach {', '.join(f'{k:g}' for k in knots)} ({', '.join(mach_law_names(name, knots))})"
-             for name, knots in laws.items()]
+    parts = [_law_text(name, knots) for name, knots in laws.items()]
     return " Mach laws (piecewise linear in Mach): " + "; ".join(parts) + "."
 
 
@@ -96,7 +138,12 @@ def law_name(base: str, laws: Mapping[str, tuple]) -> str:
     """``six-dof`` or ``six-dof[CX0(M 2,2.5)]``: the catalog name of a variant."""
     if not laws:
         return base
-    return base + "[" + ",".join(f"{n}(M {'/'.join(f'{k:g}' for k in ks)})" for n, ks in laws.items()) + "]"
+    def one(n, ks):
+        if isinstance(ks, MachSlope):
+            return f"{n}+{slope_name(n)}(M-{ks.reference:g})"
+        return f"{n}(M {'/'.join(f'{k:g}' for k in ks)})"
+
+    return base + "[" + ",".join(one(n, ks) for n, ks in laws.items()) + "]"
 
 
 def time_of_flight_start(x, t, mass, diameter, rho):

@@ -378,6 +378,7 @@ def build(laws=None) -> Model:
         initial=initial_state,
         initial_names=INITIAL,
         units=_range.law_units(UNITS, laws),
+        mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}),
         description=(
             "Rigid axially symmetric projectile in six degrees of freedom (McCoy's formulation: body axis and "
             "angular momentum vectors), x down range, SI units; time, swerve and pitch/yaw fitted together."
