@@ -96,32 +96,20 @@ def noisy(exact, rng, names):
 
 
 def _peer_rhs(coef, k):
-    m, ix, iy, d, rho = k["mass"], k["Ix"], k["Iy"], k["diameter"], k["rho"]
-    area = math.pi * d * d / 4
-    cx0, cx2, cna, cma, cmq, cypa, cnpa, clp = (coef[n] for n in COEFFICIENTS)
+    """The documented equations in x (McCoy's body axis and angular momentum), the
+    loads from the tests' scalar force model (`six_dof_reference.loads_of`)."""
+    m, ix, iy = k["mass"], k["Ix"], k["Iy"]
+    loads = ref.loads_of(coef, k)
     g = ref.G
 
     def rhs(x, s):
         t, y, z, u, v, w, ax, ay, az, hx, hy, hz = s
-        speed = math.sqrt(u * u + v * v + w * w)
         n = math.sqrt(ax * ax + ay * ay + az * az)
         ex, ey, ez = ax / n, ay / n, az / n
-        qs = 0.5 * rho * speed * speed * area
-        along = u * ex + v * ey + w * ez
-        fx, fy, fz = u - along * ex, v - along * ey, w - along * ez
-        sin2 = (fx * fx + fy * fy + fz * fz) / (speed * speed)
         h_axial = hx * ex + hy * ey + hz * ez
         spin = iy / ix * h_axial
-        tx, ty, tz = hx - h_axial * ex, hy - h_axial * ey, hz - h_axial * ez
-        cx, cy, cz = v * ez - w * ey, w * ex - u * ez, u * ey - v * ex
-        ratio = spin * d / speed
-        axial = cx0 + cx2 * sin2
-        Fx = qs * (-axial * ex - cna * fx / speed + cypa * ratio * cx / speed)
-        Fy = qs * (-axial * ey - cna * fy / speed + cypa * ratio * cy / speed)
-        Fz = qs * (-axial * ez - cna * fz / speed + cypa * ratio * cz / speed)
-        Mx = qs * d * (cma * cx / speed + cmq * d / speed * tx + cnpa * ratio * fx / speed + clp * ratio * ex)
-        My = qs * d * (cma * cy / speed + cmq * d / speed * ty + cnpa * ratio * fy / speed + clp * ratio * ey)
-        Mz = qs * d * (cma * cz / speed + cmq * d / speed * tz + cnpa * ratio * fz / speed + clp * ratio * ez)
+        (Fx, Fy, Fz), (Mx, My, Mz) = loads(u, v, w, ex, ey, ez, spin, hx - h_axial * ex, hy - h_axial * ey,
+                                           hz - h_axial * ez)
         return [1 / u, v / u, w / u, Fx / m / u, Fy / m / u, (Fz / m + g) / u,
                 (hy * az - hz * ay) / u, (hz * ax - hx * az) / u, (hx * ay - hy * ax) / u,
                 Mx / iy / u, My / iy / u, Mz / iy / u]

@@ -1,4 +1,4 @@
-"""Run every benchmark table (B1-B8) and write benchmarks/results/*.json.
+"""Run every benchmark table (B1-B9) and write benchmarks/results/*.json.
 
 Usage: ``python benchmarks/run_all.py [--quick] [--only b1 b3 ...]``
 
@@ -25,9 +25,10 @@ SCRIPTS = {
     "b6": "b6_noise_cost.py",
     "b7": "b7_diagnosis_round.py",
     "b8": "b8_joint_fits.py",
+    "b9": "b9_range.py",
 }
 QUICK = {"b1": ["--quick"], "b2": ["--quick"], "b3": ["--quick"], "b4": ["--quick"], "b5": [], "b6": [], "b7": [],
-         "b8": []}
+         "b8": [], "b9": ["--quick"]}
 
 
 def main(argv=None):

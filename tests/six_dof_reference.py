@@ -42,6 +42,37 @@ def rotation(q):
     ])
 
 
+def loads_of(c, k):
+    """``loads(u, v, w, ex, ey, ez, spin, tx, ty, tz) -> (force, moment)`` in the
+    range frame, the documented force and moment model for coefficients `c` and
+    constants `k`, in scalar Python arithmetic (the rolling body needs ~10^5 steps:
+    numpy's small-array overhead would dominate). Velocity (u, v, w), body axis
+    (ex, ey, ez), spin, transverse angular velocity (tx, ty, tz)."""
+    rho, d = k["rho"], k["diameter"]
+    area = math.pi * d * d / 4
+    cx0, cx2, cna, cma = c["CX0"], c.get("CX2", 0.0), c.get("CNa", 0.0), c.get("Cma", 0.0)
+    cmq, cypa, cnpa, clp = c.get("Cmq", 0.0), c.get("CYpa", 0.0), c.get("Cnpa", 0.0), c.get("Clp", 0.0)
+
+    def loads(u, v, w, ex, ey, ez, spin, tx, ty, tz):
+        speed = math.sqrt(u * u + v * v + w * w)
+        qs = 0.5 * rho * speed * speed * area
+        along = u * ex + v * ey + w * ez
+        fx, fy, fz = u - along * ex, v - along * ey, w - along * ez  # cross flow
+        sin2 = (fx * fx + fy * fy + fz * fz) / (speed * speed)
+        cx, cy, cz = v * ez - w * ey, w * ex - u * ez, u * ey - v * ex  # V x e
+        ratio = spin * d / speed
+        axial = cx0 + cx2 * sin2
+        force = (qs * (-axial * ex - cna * fx / speed + cypa * ratio * cx / speed),
+                 qs * (-axial * ey - cna * fy / speed + cypa * ratio * cy / speed),
+                 qs * (-axial * ez - cna * fz / speed + cypa * ratio * cz / speed))
+        moment = (qs * d * (cma * cx / speed + cmq * d / speed * tx + cnpa * ratio * fx / speed + clp * ratio * ex),
+                  qs * d * (cma * cy / speed + cmq * d / speed * ty + cnpa * ratio * fy / speed + clp * ratio * ey),
+                  qs * d * (cma * cz / speed + cmq * d / speed * tz + cnpa * ratio * fz / speed + clp * ratio * ez))
+        return force, moment
+
+    return loads
+
+
 def six_dof(values, constants, stations, rtol=1e-12, atol=1e-13):
     """``{t, y, z, theta, psi}`` at the stations (m) for the unknowns of `six-dof`."""
     c, k = values, constants
@@ -60,14 +91,9 @@ def six_dof(values, constants, stations, rtol=1e-12, atol=1e-13):
     y0 = np.concatenate([[values["t0"] * 0.0, 0.0, values["y0"], values["z0"]],
                          [u0, values["v0"], values["w0"]], q0, omega_body])
 
-    rho, d = k["rho"], k["diameter"]
-    area = math.pi * d * d / 4
-    cx0, cx2, cna, cma = c["CX0"], c.get("CX2", 0.0), c.get("CNa", 0.0), c.get("Cma", 0.0)
-    cmq, cypa, cnpa, clp = c.get("Cmq", 0.0), c.get("CYpa", 0.0), c.get("Cnpa", 0.0), c.get("Clp", 0.0)
+    loads = loads_of(c, k)
 
     def rhs(time, s):
-        # Scalar Python arithmetic (the rolling body needs ~10^5 steps: numpy's small-array
-        # overhead would dominate); the same equations as `aero` with the rotation written out.
         u, v, w, qw, qx, qy, qz, p, qq, r = (float(a) for a in s[4:14])
         n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
@@ -75,25 +101,12 @@ def six_dof(values, constants, stations, rtol=1e-12, atol=1e-13):
         r21, r22, r23 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
         r31, r32, r33 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
         ex, ey, ez = r11, r21, r31
-        speed = math.sqrt(u * u + v * v + w * w)
-        qs = 0.5 * rho * speed * speed * area
-        along = u * ex + v * ey + w * ez
-        fx, fy, fz = u - along * ex, v - along * ey, w - along * ez  # cross flow
-        sin2 = (fx * fx + fy * fy + fz * fz) / (speed * speed)
-        cx, cy, cz = v * ez - w * ey, w * ex - u * ez, u * ey - v * ex  # V x e
         wx = r11 * p + r12 * qq + r13 * r  # angular velocity, range frame
         wy = r21 * p + r22 * qq + r23 * r
         wz = r31 * p + r32 * qq + r33 * r
         spin = wx * ex + wy * ey + wz * ez
-        tx, ty, tz = wx - spin * ex, wy - spin * ey, wz - spin * ez
-        ratio = spin * d / speed
-        axial = cx0 + cx2 * sin2
-        Fx = qs * (-axial * ex - cna * fx / speed + cypa * ratio * cx / speed)
-        Fy = qs * (-axial * ey - cna * fy / speed + cypa * ratio * cy / speed)
-        Fz = qs * (-axial * ez - cna * fz / speed + cypa * ratio * cz / speed)
-        Mx = qs * d * (cma * cx / speed + cmq * d / speed * tx + cnpa * ratio * fx / speed + clp * ratio * ex)
-        My = qs * d * (cma * cy / speed + cmq * d / speed * ty + cnpa * ratio * fy / speed + clp * ratio * ey)
-        Mz = qs * d * (cma * cz / speed + cmq * d / speed * tz + cnpa * ratio * fz / speed + clp * ratio * ez)
+        (Fx, Fy, Fz), (Mx, My, Mz) = loads(u, v, w, ex, ey, ez, spin, wx - spin * ex, wy - spin * ey,
+                                           wz - spin * ez)
         M1 = r11 * Mx + r21 * My + r31 * Mz  # body axes: R^T M
         M2 = r12 * Mx + r22 * My + r32 * Mz
         M3 = r13 * Mx + r23 * My + r33 * Mz

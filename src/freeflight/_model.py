@@ -163,6 +163,8 @@ class Model:
     - `optional`: channels the data may lack altogether (a range that times its
       stations but photographs no angle); the others must be columns, though any
       value may be missing at a station.
+    - `length_unit`: the unit of ``x`` where the model fixes it (``"m"`` for the SI
+      range models), for labels; None where it is the data's (ft or m).
     - `mach_variant`: optional ``mach_variant(coefficient, reference) -> Model``:
       this model with `coefficient` changing linearly with Mach number about the
       `reference` Mach number, its slope a new unknown ``<coefficient>_M`` (equal to
@@ -204,6 +206,7 @@ class Model:
     optional: tuple[str, ...] = ()
     check_data: Callable | None = None
     mach_variant: Callable | None = None
+    length_unit: str | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731

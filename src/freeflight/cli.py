@@ -331,6 +331,8 @@ def _load_inputs(args):
             raise DataError(f"--json {args.json}: inside the --report folder, which is replaced as a whole")
     flights = read_flights(args.data, columns=_renames(args.columns))
     model = load_model(args.model)
+    if getattr(args, "length_unit", "") is None:  # the model's own unit (SI range models: m), else ft
+        args.length_unit = model.length_unit or "ft"
     return flights, model
 
 
@@ -631,8 +633,9 @@ def _add_fit_arguments(parser) -> None:
                         "in consistent units (see freeflight.Reference)")
     parser.add_argument("--convention", default="qd/2V", choices=("qd/2V", "qd/V"),
                         help="rate that non-dimensionalises damping and Magnus in the table (default qd/2V)")
-    parser.add_argument("--length-unit", default="ft", metavar="UNIT",
-                        help="unit of the stations x, for report labels (default ft)")
+    parser.add_argument("--length-unit", default=None, metavar="UNIT",
+                        help="unit of the stations x, for report labels (default: the model's, m for the SI range "
+                        "models six-dof and point-mass; else ft)")
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead of the summary")
     parser.add_argument("--report", metavar="DIR", help="write report.md with PNG figures to DIR")
     parser.add_argument("--intervals", choices=("linear", "profile"), default="linear",

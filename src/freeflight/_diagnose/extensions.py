@@ -185,6 +185,14 @@ def held_at_zero(result, role: str) -> tuple[str, ...]:
     return tuple(found)
 
 
+def first_added(before, after):
+    """``(name, value, stderr)`` of the first unknown `after` adds to `before`, or None."""
+    added = [n for n in added_names(before, after) if n in after.parameters]
+    if not added:
+        return None
+    return (added[0], *_estimate(after, added[0]))
+
+
 def _estimate(after, name):
     p = after.parameters[name]
     return p.value, (p.stderr if p.stderr is not None else math.nan)
@@ -445,12 +453,12 @@ class StationOffset(Extension):
         return found
 
     def describe(self, before, after, target):
-        added = [n for n in added_names(before, after) if n in after.parameters]
-        if not added:
+        added = first_added(before, after)
+        if added is None:
             return super().describe(before, after, target)
-        value, stderr = _estimate(after, added[0])
-        x = _STATION_OF[added[0]]
-        unit = after.model.units.get(added[0], "")
+        name, value, stderr = added
+        x = _STATION_OF[name]
+        unit = after.model.units.get(name, "")
         return (f"station x = {x:.4g} puts an offset of {value:+.3g} ± {stderr:.2g}{' ' + unit if unit else ''} on "
                 f"{target} of every flight measured there: a survey or timing error of that station")
 
@@ -483,10 +491,10 @@ class MachDependence(Extension):
         return found
 
     def describe(self, before, after, target):
-        added = [n for n in added_names(before, after) if n in after.parameters]
-        if not added:
+        added = first_added(before, after)
+        if added is None:
             return super().describe(before, after, target)
-        value, stderr = _estimate(after, added[0])
+        _, value, stderr = added
         machs = _launch_machs(after)
         base = after.parameters[target].value
         reference = _MACH_REFERENCE.get(after.model, math.nan)

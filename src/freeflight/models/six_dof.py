@@ -261,8 +261,49 @@ def _timed(flight):
         if exponents is not None and np.all(np.isfinite(exponents)):
             constant = int(np.argmin(np.abs(exponents)))
             modes = np.array([exponents[j] for j in range(3) if j != constant])
+            modes = _best_pair(both, xi, modes)
             shot["modes"] = modes[np.argsort(-np.abs(modes.imag))]
     return shot
+
+
+#: The grid on which `_best_pair` searches the second mode: frequencies (fractions of
+#: the anchor's) and damping rates (1/m).
+PAIR_FREQUENCIES = np.linspace(-1.0, 1.0, 201)
+PAIR_DAMPINGS = np.linspace(0.0, 0.05, 11)
+
+
+def _best_pair(x, xi, modes):
+    """The two modes of the angular motion, robust to a pencil that misses the weaker
+    one (a shot whose slow arm is small next to the noise): each pencil mode in turn
+    is the anchor, the other is searched on a grid of frequencies (up to the
+    anchor's, either sense) and damping rates, the amplitudes of the anchor, the
+    searched mode and a constant fitted linearly; the pair of least residual wins
+    (the pencil's own pair among them)."""
+    best, best_ssr = modes, _pair_ssr(x, xi, modes[None])[0]
+    for anchor in modes:
+        grid = (-PAIR_DAMPINGS[:, None] + 1j * abs(anchor.imag) * PAIR_FREQUENCIES[None, :]).ravel()
+        grid = grid[np.abs(grid.imag - anchor.imag) > 0.05 * abs(anchor.imag)]
+        grid = grid[np.abs(grid.imag) > 1e-3 * abs(anchor.imag)]
+        pairs = np.stack([np.full(grid.shape, anchor), grid], axis=1)
+        ssr = _pair_ssr(x, xi, pairs)
+        k = int(np.argmin(ssr))
+        if ssr[k] < best_ssr:
+            best, best_ssr = pairs[k], ssr[k]
+    return best
+
+
+def _pair_ssr(x, xi, pairs):
+    """Residual sums of squares of `xi` against ``a exp(l1 x) + b exp(l2 x) + c`` for
+    every pair ``(G, 2)`` of exponents (normal equations, all pairs at once)."""
+    u = x - x[0]
+    basis = np.concatenate([np.exp(pairs[:, None, :] * u[None, :, None]), np.ones((len(pairs), len(u), 1))], axis=2)
+    gram = np.einsum("gsi,gsj->gij", basis.conj(), basis)
+    rhs = np.einsum("gsi,s->gi", basis.conj(), xi)
+    with np.errstate(all="ignore"):
+        coef = np.linalg.solve(gram + 1e-12 * np.eye(3), rhs[..., None])[..., 0]
+    fitted = np.einsum("gsi,gi->gs", basis, coef)
+    ssr = np.sum(np.abs(xi[None, :] - fitted) ** 2, axis=1)
+    return np.where(np.isfinite(ssr), ssr, np.inf)
 
 
 def _angular(shot, modes):
@@ -378,6 +419,7 @@ def build(laws=None) -> Model:
         initial=initial_state,
         initial_names=INITIAL,
         units=_range.law_units(UNITS, laws),
+        length_unit="m",
         mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}),
         description=(
             "Rigid axially symmetric projectile in six degrees of freedom (McCoy's formulation: body axis and "
