@@ -103,3 +103,14 @@ def test_coefficient_conversion_refuses_models_of_aerodynamic_coefficients(fitte
     reference = ff.Reference(rho=1.2, S=np.pi * 0.02**2 / 4, d=0.02, Iy=6e-5)
     with pytest.raises(ff.ParameterError, match="fits the aerodynamic coefficients themselves"):
         fitted.coefficients(reference)
+
+
+def test_the_report_draws_the_yaw_card(fitted, tmp_path):
+    """theta against psi for a model that measures them among other channels."""
+    from freeflight import _report
+
+    assert _report.crossplot_channels(fitted.model) == ("theta", "psi")
+    assert _report.crossplot_channels(ff.models.get("point-mass")) is None
+    figure = _report.figure_crossplot(fitted, fitted.flights.names[0])
+    axes = figure.axes[0]
+    assert axes.get_xlabel() == "psi (deg)" and axes.get_ylabel() == "theta (deg)"

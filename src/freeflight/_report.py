@@ -115,7 +115,7 @@ def figure_flight(result, flight: str, *, length_unit: str = "ft"):
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_ylabel(_with_unit(channel, channel_unit(model, channel)))
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8, frameon=False, ncols=2)
+    axes[0].legend(loc="best", fontsize=8, frameon=False, ncols=2)
     axes[-1].set_xlabel(_with_unit("distance x", length_unit))
     sd = result.sd_per_flight.get(flight, float("nan"))
     units = {channel_unit(model, c) for c in channels}
@@ -126,10 +126,22 @@ def figure_flight(result, flight: str, *, length_unit: str = "ft"):
     return figure
 
 
+def crossplot_channels(model) -> tuple[str, str] | None:
+    """``(vertical, horizontal)`` of the angle crossplot: the two channels of a
+    two-channel model (alpha vs beta), or theta against psi where a model measures
+    both among others (the range's "yaw card" of `six-dof`); None otherwise."""
+    if len(model.channel_names) == 2:
+        return model.channel_names[0], model.channel_names[1]
+    if {"theta", "psi"} <= set(model.channel_names):
+        return "theta", "psi"
+    return None
+
+
 def figure_crossplot(result, flight: str):
-    """The first channel against the second for one flight (alpha vs beta, theta vs psi)."""
+    """One angle channel against the other for one flight (alpha vs beta, theta vs
+    psi: `crossplot_channels`)."""
     model, record = result.model, result.flights[flight]
-    vertical, horizontal = model.channel_names[:2]
+    vertical, horizontal = crossplot_channels(model)
     curve = _curve(result, flight)
     figure = _new_figure(5.2, 5.0)
     ax = figure.subplots()
@@ -486,9 +498,10 @@ def _fit_figures(folder, fit, length_unit) -> list[str]:
         name = f"fit_{i:02d}_{_safe(record.name)}.png"
         _save(figure_flight(fit, record.name, length_unit=length_unit), folder / name)
         lines += [f"![{record.name}: measured and fitted]({name})", ""]
-    if len(model.channel_names) == 2:
-        vertical, horizontal = model.channel_names
-        lines += [f"### Crossplot: {vertical} against {horizontal}", ""]
+    if crossplot_channels(model) is not None:
+        vertical, horizontal = crossplot_channels(model)
+        card = " (the yaw card)" if len(model.channel_names) > 2 else ""
+        lines += [f"### Crossplot: {vertical} against {horizontal}{card}", ""]
         for i, record in enumerate(shown, start=1):
             name = f"crossplot_{i:02d}_{_safe(record.name)}.png"
             _save(figure_crossplot(fit, record.name), folder / name)
