@@ -580,6 +580,113 @@ dict(batch.info)
 '''),
 ]
 
+
+# -- 07 ------------------------------------------------------------------------------------
+
+RANGE = [
+    md(r"""
+# A spark-range programme in six degrees of freedom: `six-dof`
+
+A spark range records, at every station, the **time of arrival** of the shot, the
+**position** of its centre of gravity across the range ($y$ right, $z$ down) and its
+**orientation** (pitch $\theta$, yaw $\psi$). `six-dof` integrates a rigid, axially
+symmetric projectile in six degrees of freedom (McCoy's body-axis and angular-momentum
+form, $x$ down range, SI units) and fits it to all of them at once, the shots sharing
+one set of aerodynamic coefficients: drag from the times, normal and Magnus force from
+the swerve, the moments from the angular motion. Equations, signs and the data format:
+`docs/range.md`.
+
+Here: five shots of a 20 mm-class spin-stabilised shell at about Mach 2.7, 50 stations
+over 150 m, at the noise of spark ranges (1 µs, 0.5 mm, 0.1°).
+"""),
+    code(SETUP),
+    code('''
+from freeflight.models import six_dof
+
+shots = 3 if SMALL else 5
+rng = np.random.default_rng(7)
+per_shot = []
+for _ in range(shots):
+    u0 = 920 + rng.uniform(-20, 20)  # launch speed (m/s); the spin follows it (one twist)
+    per_shot.append({"u0": u0, "p0": 12000 * u0 / 920, "theta0": rng.uniform(-3, 3), "psi0": rng.uniform(-3, 3),
+                     "dtheta0": rng.uniform(-0.15, 0.15), "dpsi0": rng.uniform(-0.15, 0.15),
+                     "v0": rng.uniform(-1, 1), "w0": rng.uniform(-1, 1)})
+noise = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1}
+flights = synthesize("six-dof", six_dof.TRUTH, stations=50, first=2.0, length=150.0, flights=shots,
+                     constants=six_dof.SHELL, noise=noise, seed=3, per_flight=per_shot)
+flights.names, list(flights[0].columns)
+'''),
+    md("""
+## The fit, from the data alone
+
+Channels in five units: the known sigmas weigh them (`noise=`). The starting values
+come from the data: drag from a quadratic fit of the times, the angular motion's two
+arms by a matrix pencil (their exponents give Cma and the spin by linear theory, their
+damping Cmq), the normal force from the swerve.
+"""),
+    code('''
+result = ff.fit("six-dof", flights, noise=noise)
+display(Markdown(result.summary()))
+'''),
+    code('''
+rows = []
+for name in ("CX0", "CX2", "CNa", "Cma", "Cmq", "CYpa", "Cnpa", "Clp"):
+    p = result.parameters[name]
+    rows.append(f"| {name} | {six_dof.TRUTH[name]:.4g} | {p.value:.4g} | {p.stderr:.2g} | "
+                f"{(p.value - six_dof.TRUTH[name]) / p.stderr:+.2f} |")
+header = "| coefficient | truth | fitted | std. error | off by (std. errors) |\\n|---|---|---|---|---|\\n"
+display(Markdown(header + "\\n".join(rows)))
+'''),
+    md(r"""
+## Swerve and the yaw card
+
+The swerve ($y$, $z$ against $x$) carries the normal force and gravity's drop; the yaw
+card ($\theta$ against $\psi$) shows the fast and slow arms of the angular motion. The
+fitted curves are the dense trajectory: the stations sample the fast arm a few times a
+cycle.
+"""),
+    code('''
+name = flights.names[0]
+dense = result.predict(name)
+record = flights[name]
+fig, (swerve, card) = plt.subplots(1, 2, figsize=(11, 4.2))
+for channel, colour in (("y", "C0"), ("z", "C1")):
+    swerve.plot(dense["x"], 1000 * dense[channel], color=colour, label=f"{channel} fitted")
+    swerve.plot(record.x, 1000 * record.columns[channel], "o", ms=3, mfc="none", color=colour,
+                label=f"{channel} measured")
+swerve.set(xlabel="x (m)", ylabel="position (mm)", title=f"{name}: swerve")
+swerve.legend(fontsize=8)
+card.plot(dense["psi"], dense["theta"], lw=1, label="fitted")
+card.plot(record.columns["psi"], record.columns["theta"], "o", ms=3, mfc="none", color="C3", label="measured")
+card.set(xlabel="psi (deg)", ylabel="theta (deg)", title=f"{name}: yaw card", aspect="equal")
+card.legend(fontsize=8)
+fig.tight_layout()
+'''),
+    md("""
+## Drag against Mach number
+
+Each shot slows from about Mach 2.7 to 2.5 over the range. A programme launched at
+several speeds can fit a coefficient as a **Mach law** (values at knots in Mach,
+piecewise linear: `six_dof.build({"CX0": (2.2, 2.8)})`); here the launch speeds are
+alike and the drag is constant. The band is one standard error of the fitted CX0 over
+the Mach numbers the shots flew.
+"""),
+    code('''
+paths = [result.predict(n) for n in flights.names]
+speed = np.concatenate([np.sqrt(p["u"] ** 2 + p["v"] ** 2 + p["w"] ** 2) for p in paths])
+mach = speed / six_dof.SHELL["sound_speed"]
+cx0 = result.parameters["CX0"]
+span = np.linspace(mach.min(), mach.max(), 2)
+fig, ax = plt.subplots(figsize=(6, 3.4))
+ax.fill_between(span, cx0.value - cx0.stderr, cx0.value + cx0.stderr, alpha=0.3, label="fit ± 1 std. error")
+ax.plot(span, [cx0.value] * 2, label="fitted CX0")
+ax.axhline(six_dof.TRUTH["CX0"], color="k", ls="--", lw=1, label="truth")
+ax.set(xlabel="Mach number", ylabel="CX0", title="Zero-yaw drag over the Mach numbers flown")
+ax.legend(fontsize=8)
+fig.tight_layout()
+'''),
+]
+
 NOTEBOOKS = {
     "01_linear_tricyclic.ipynb": LINEAR_TRICYCLIC,
     "02_gemini_four_flights.ipynb": GEMINI,
@@ -587,6 +694,7 @@ NOTEBOOKS = {
     "04_rolling_trimmed_capsule.ipynb": ROLLING,
     "05_find_the_hidden_effect.ipynb": HIDDEN,
     "06_many_flights_with_vmap.ipynb": BATCH,
+    "07_spark_range_six_dof.ipynb": RANGE,
 }
 
 

@@ -35,6 +35,7 @@ PREREQUISITES = {  # notebook: [(available?, what is missing)]
     "05_find_the_hidden_effect": [(lambda: hasattr(ff, "diagnose"), "freeflight.diagnose")],
     "06_many_flights_with_vmap": [(_synthesize, "freeflight.synthesize"),
                                   (lambda: hasattr(ff, "fit_batch"), "freeflight.fit_batch")],
+    "07_spark_range_six_dof": [(lambda: "six-dof" in ff.models.names(), "the six-dof model")],
 }
 
 
