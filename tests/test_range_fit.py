@@ -86,6 +86,15 @@ def test_drag_linear_in_mach_across_launch_speeds():
         assert abs(parameter.value / truth[name] - 1) < 0.01
     constant = _fit("point-mass", flights)
     assert constant.sd > 3 * result.sd  # one drag for all speeds does not fit the times
+    # The report's curve: at the knots, the knot values and their standard errors.
+    from freeflight._curves import mach_curves
+
+    curve = mach_curves(result, mach=[2.2, 2.8])["CX0"]
+    for k, name in enumerate(("CX0_1", "CX0_2")):
+        assert curve.value[k] == pytest.approx(result.parameters[name].value, rel=1e-12)
+        assert curve.stderr[k] == pytest.approx(result.parameters[name].stderr, rel=1e-9)
+    flown = mach_curves(result)["CX0"].mach
+    assert 1.5 < flown[0] < 734 / 340 and 2.8 < flown[-1] < 3.0  # from the slowest station to the fastest launch
 
 
 def test_mach_law_models_name_their_knots():

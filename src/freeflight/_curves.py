@@ -68,3 +68,53 @@ def moment_curves(result, alpha=None) -> dict[str, Curve]:
         label = (f"({terms}) alpha" if cubic is not None else f"{terms} alpha") if power == 1 else terms
         curves[name] = Curve(alpha, value, stderr, label)
     return curves
+
+
+@dataclasses.dataclass(frozen=True)
+class MachCurve:
+    """One curve of `mach_curves`: `mach`, `value` and `stderr` at each Mach number,
+    `label` (the coefficient and its law)."""
+
+    mach: np.ndarray
+    value: np.ndarray
+    stderr: np.ndarray
+    label: str
+
+
+def mach_curves(result, mach=None) -> dict[str, MachCurve]:
+    """``{coefficient: MachCurve}`` of a range model's fit (`Model.mach_laws`): the
+    drag and every coefficient given a Mach law, over the Mach numbers the shots flew
+    (default: 101 points from the slowest station to the fastest launch, from the
+    fitted motion), each with its band of one standard error. The laws are linear in
+    their unknowns, so the band is exact: the law's gradient (one evaluation per
+    unknown) against the fit's covariance. Empty for other models, or where a law's
+    unknowns are per flight."""
+    model = result.model
+    if model.mach_laws is None:
+        return {}
+    if mach is None:
+        speeds = []
+        for flight in result.flights:
+            path = result.predict(flight.name, points=41)
+            speeds.append(np.sqrt(path["u"] ** 2 + path["v"] ** 2 + path["w"] ** 2) / flight.constant("sound_speed"))
+        speeds = np.concatenate(speeds)
+        mach = np.linspace(float(np.min(speeds)), float(np.max(speeds)), 101)
+    mach = np.asarray(mach, dtype=float)
+    values = result.values_of(result.flights.names[0])
+    curves = {}
+    for name, (label, unknowns) in model.mach_laws(None, None).items():
+        if any(u not in result.parameters for u in unknowns):
+            continue  # per flight: no one curve
+        base = np.asarray(model.mach_laws(values, mach)[name][0], dtype=float)
+        gradient = np.stack([np.asarray(model.mach_laws({**values, u: values[u] + 1.0}, mach)[name][0]) - base
+                             for u in unknowns], axis=1)
+        free = [u for u in unknowns if u in result.free]
+        if free:
+            index = [result.free.index(u) for u in free]
+            rows = gradient[:, [unknowns.index(u) for u in free]]
+            covariance = np.asarray(result.covariance)[np.ix_(index, index)]
+            stderr = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", rows, covariance, rows), 0.0))
+        else:
+            stderr = np.zeros_like(mach)
+        curves[name] = MachCurve(mach, np.broadcast_to(base, mach.shape).copy(), stderr, label)
+    return curves

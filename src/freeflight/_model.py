@@ -163,6 +163,10 @@ class Model:
     - `optional`: channels the data may lack altogether (a range that times its
       stations but photographs no angle); the others must be columns, though any
       value may be missing at a station.
+    - `mach_laws`: optional ``mach_laws(coef, mach) -> {coefficient: (values,
+      unknowns)}``, coefficients as functions of Mach number (with ``coef`` None:
+      ``{coefficient: (label, unknowns)}``); the report draws them with their bands
+      (`freeflight._curves.mach_curves`; the range models).
     - `length_unit`: the unit of ``x`` where the model fixes it (``"m"`` for the SI
       range models), for labels; None where it is the data's (ft or m).
     - `mach_variant`: optional ``mach_variant(coefficient, reference) -> Model``:
@@ -207,6 +211,7 @@ class Model:
     check_data: Callable | None = None
     mach_variant: Callable | None = None
     length_unit: str | None = None
+    mach_laws: Callable | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731

@@ -256,6 +256,26 @@ def figure_moments(result, curves, *, length_unit: str = "ft"):
     return figure
 
 
+def figure_mach(result, curves):
+    """Range models: the drag and each coefficient with a Mach law against Mach
+    number over the Mach numbers flown, with the band of one standard error
+    (`freeflight._curves.mach_curves`)."""
+    figure = _new_figure(5.2 * len(curves), 3.9)
+    axes = np.atleast_1d(figure.subplots(1, len(curves)))
+    for ax, (name, curve) in zip(axes, curves.items()):
+        ax.fill_between(curve.mach, curve.value - curve.stderr, curve.value + curve.stderr, color="C0", alpha=0.25,
+                        lw=0, label="± 1 standard error")
+        ax.plot(curve.mach, curve.value, color="C0", lw=1.4, label="fit")
+        ax.set_xlabel("Mach number")
+        unit = result.model.units.get(name, "") or result.model.units.get(f"{name}_1", "")
+        ax.set_ylabel(_with_unit(name, "" if unit == "1" else unit))
+        ax.set_title(f"{curve.label}\n{result.model.name}, over the Mach numbers flown", fontsize=9)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return figure
+
+
 def figure_profile(result, name: str, *, length_unit: str = "ft"):
     """A known profile (e.g. density) along the path, every flight."""
     figure = _new_figure(6.5, 3.8)
@@ -518,6 +538,15 @@ def _fit_figures(folder, fit, length_unit) -> list[str]:
                   "covariance of the coefficients: " + "; ".join(c.label for c in curves.values()) + ".", ""]
         _save(figure_moments(fit, curves, length_unit=length_unit), folder / "moments.png")
         lines += ["![Static moment and damping against angle](moments.png)", ""]
+    from ._curves import mach_curves
+
+    against_mach = mach_curves(fit)
+    if against_mach:
+        lines += ["### Coefficients against Mach number", "",
+                  "Over the Mach numbers the shots flew (from the fitted motion), with a band of one standard "
+                  "error: " + "; ".join(c.label for c in against_mach.values()) + ".", ""]
+        _save(figure_mach(fit, against_mach), folder / "mach.png")
+        lines += ["![Coefficients against Mach number](mach.png)", ""]
     lines += ["### Convergence", ""]
     if len(fit.sd_history) > 1:
         units = {channel_unit(model, c) for c in model.channel_names}

@@ -210,3 +210,23 @@ def check_data(model, flight) -> None:
         raise DataError(f"{where}: the angles theta, psi look like radians (every one below {RADIANS_BELOW:g} in "
                         f"magnitude, largest {np.max(np.abs(values)):.3g}); the model reads degrees: multiply "
                         "them by 180/pi")
+
+
+def mach_laws_of(laws: Mapping[str, tuple], drag: str = "CX0"):
+    """`Model.mach_laws` of a range model: ``fn(coef, mach) -> {coefficient: (value,
+    unknowns)}`` for the drag and every coefficient with a law; with ``coef`` None,
+    ``{coefficient: (label, unknowns)}`` (what the curves are and what they depend on)."""
+    names = [drag] + [n for n in laws if n != drag]
+
+    def mach_laws(coef, mach):
+        out = {}
+        for name in names:
+            unknowns = mach_law_names(name, laws[name]) if name in laws else (name,)
+            if coef is None:
+                out[name] = (_law_text(name, laws[name]) if name in laws else f"{name} (no Mach law)", unknowns)
+            else:
+                out[name] = (np.asarray(coefficient(coef, name, np.asarray(mach, dtype=float), laws), dtype=float)
+                             * np.ones_like(np.asarray(mach, dtype=float)), unknowns)
+        return out
+
+    return mach_laws

@@ -105,6 +105,7 @@ def build(laws=None) -> Model:
         density_variant=scaled_coefficients(field, drag),
         units=_range.law_units(UNITS, laws),
         length_unit="m",
+        mach_laws=_range.mach_laws_of(laws),
         mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}),
         description=("Point-mass (3-DOF) trajectory with drag, x down range, SI units: time of arrival and "
                      "position for drag-only reductions." + _range.law_description(laws)),

@@ -420,6 +420,7 @@ def build(laws=None) -> Model:
         initial_names=INITIAL,
         units=_range.law_units(UNITS, laws),
         length_unit="m",
+        mach_laws=_range.mach_laws_of(laws),
         mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}),
         description=(
             "Rigid axially symmetric projectile in six degrees of freedom (McCoy's formulation: body axis and "
