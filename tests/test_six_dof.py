@@ -120,3 +120,23 @@ def test_six_dof_sensitivities_match_finite_differences_of_the_independent_integ
                 continue
             error = np.abs(partials[channel][name] - difference).max() / scale
             assert error < 1e-4, f"d{channel}/d{name}: relative error {error:.1e}"
+
+
+def test_small_yaw_swerve_follows_linear_theory():
+    """Linear theory of the swerve (McCoy ch. 10): at small yaw the normal force turns
+    the path toward the nose, ``y'' = k_N (psi - chi)``, ``z'' = -k_N (theta - gamma)``,
+    ``k_N = rho S CNa / (2 m)``, chi and gamma the path's yaw and pitch. Checked on the
+    simulated motion (no gravity, no drag or Magnus force), the accelerations by
+    differences of a fine grid."""
+    values = {**TRUTH, "CX0": 0.0, "CX2": 0.0, "CYpa": 0.0, "g": 0.0, "theta0": 1.0, "psi0": -0.5,
+              "dtheta0": 0.05, "dpsi0": 0.03}
+    x = np.linspace(0.0, 60.0, 6001)
+    out = ff.simulate("six-dof", values, x, constants=SHELL, integrator=TIGHT)
+    k_n = SHELL["rho"] * np.pi * SHELL["diameter"] ** 2 / 4 * values["CNa"] / (2 * SHELL["mass"])
+    chi, gamma = np.arctan2(out["v"], out["u"]), -np.arctan2(out["w"], out["u"])
+    inner = slice(50, -50)
+    for position, angle, path, sign in (("y", "psi", chi, 1.0), ("z", "theta", gamma, -1.0)):
+        acceleration = np.gradient(np.gradient(out[position], x), x)[inner]
+        predicted = sign * k_n * (np.radians(out[angle]) - path)[inner]
+        error = np.abs(acceleration - predicted).max() / np.abs(predicted).max()
+        assert error < 0.02, (position, error)
