@@ -34,6 +34,18 @@ class Curve:
     label: str
 
 
+def band(result, names, gradient) -> np.ndarray:
+    """One standard error of a curve linear in the unknowns `names` with `gradient`
+    ``(points, names)``, from the fit's covariance; a fixed unknown adds none."""
+    free = [n for n in names if n in result.free]
+    if not free:
+        return np.zeros(gradient.shape[0])
+    index = [result.free.index(n) for n in free]
+    rows = gradient[:, [names.index(n) for n in free]]
+    covariance = np.asarray(result.covariance)[np.ix_(index, index)]
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", rows, covariance, rows), 0.0))
+
+
 def moment_curves(result, alpha=None) -> dict[str, Curve]:
     """``{"static": Curve, "damping": Curve}`` of `result` (a `FitResult`) at `alpha`
     (deg; default 0 .. the largest measured angle, 101 points), for the curves whose
@@ -56,14 +68,7 @@ def moment_curves(result, alpha=None) -> dict[str, Curve]:
         values = [result.parameters[n].value for n in names]
         gradient = np.stack([alpha**power, alpha ** (power + 2)][: len(names)], axis=1)
         value = gradient @ np.asarray(values)
-        free = [n for n in names if n in result.free]
-        if free:
-            index = [result.free.index(n) for n in free]
-            rows = gradient[:, [names.index(n) for n in free]]
-            covariance = np.asarray(result.covariance)[np.ix_(index, index)]
-            stderr = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", rows, covariance, rows), 0.0))
-        else:
-            stderr = np.zeros_like(alpha)
+        stderr = band(result, names, gradient)
         terms = linear if cubic is None else f"{linear} + {cubic} alpha^2"
         label = (f"({terms}) alpha" if cubic is not None else f"{terms} alpha") if power == 1 else terms
         curves[name] = Curve(alpha, value, stderr, label)
@@ -108,13 +113,6 @@ def mach_curves(result, mach=None) -> dict[str, MachCurve]:
         base = np.asarray(model.mach_laws(values, mach)[name][0], dtype=float)
         gradient = np.stack([np.asarray(model.mach_laws({**values, u: values[u] + 1.0}, mach)[name][0]) - base
                              for u in unknowns], axis=1)
-        free = [u for u in unknowns if u in result.free]
-        if free:
-            index = [result.free.index(u) for u in free]
-            rows = gradient[:, [unknowns.index(u) for u in free]]
-            covariance = np.asarray(result.covariance)[np.ix_(index, index)]
-            stderr = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", rows, covariance, rows), 0.0))
-        else:
-            stderr = np.zeros_like(mach)
+        stderr = band(result, list(unknowns), gradient)
         curves[name] = MachCurve(mach, np.broadcast_to(base, mach.shape).copy(), stderr, label)
     return curves
