@@ -669,8 +669,7 @@ def for_model(model, obj) -> Flights:
     flights = as_flights(obj)
     if not any(c not in f.columns for f in flights for c in model.optional):
         return flights
-    nan = np.full
-    return Flights([f.with_columns(**{c: nan(f.n_stations, np.nan) for c in model.optional if c not in f.columns})
+    return Flights([f.with_columns(**{c: np.full(f.n_stations, np.nan) for c in model.optional if c not in f.columns})
                     for f in flights], source=flights.source, sha256=flights.sha256)
 
 

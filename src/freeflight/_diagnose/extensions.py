@@ -49,7 +49,7 @@ import numpy as np
 
 from .._errors import ModelError
 from .checks import STATION_FLIGHTS, station_offset
-from .variants import GRADIENT, bias_name, density_variant, extended
+from .variants import GRADIENT, bias_name, density_variant, extended, own_start
 
 
 @dataclasses.dataclass(frozen=True)
@@ -562,15 +562,12 @@ def station_offset_model(model, channel: str, x: float):
         observed[channel] = observed[channel] + jnp.where(jnp.abs(at - x) <= tolerance, coef[name], 0.0)
         return observed
 
-    def start(_, flights, fixed):
-        return model.start(model, flights, fixed) if model.start is not None else {}
-
     from .._model import channel_unit
 
     built = model.replace(
         name=f"{model.name}+{name}", coefficients=model.coefficients + (name,), channels=model.channel_names,
         observe=observe, held={**model.held, name: 0.0}, roles={**model.roles, name: "bias"},
-        start=start if model.start is not None else None, batch_start=None, density_variant=None,
+        start=own_start(model), batch_start=None, density_variant=None,
         mach_variant=None, units={**model.units, name: channel_unit(model, channel)},
         description=f"{model.name} with {name}, an offset of {channel} at x = {x:g}. " + model.description)
     _STATION_MODELS[key] = (built, name)

@@ -54,6 +54,18 @@ def density_variant(model: Model) -> Callable | None:
     return original(model).density_variant
 
 
+def own_start(model: Model):
+    """A start for a variant of `model` that runs the model's own heuristic on the
+    model itself (its own names), or None where the model has none."""
+    if model.start is None:
+        return None
+
+    def start(_, flights, fixed):
+        return model.start(model, flights, fixed)
+
+    return start
+
+
 def extended(model: Model) -> Model:
     """`model` plus a held-at-0 bias per channel and (where registered) a held-at-0
     density gradient; built once per model. An extended model is its own extension."""
@@ -73,8 +85,6 @@ def extended(model: Model) -> Model:
             observed[channel_of_bias[bias]] = observed[channel_of_bias[bias]] + coef[bias]
         return observed
 
-    def start(_, flights, fixed):  # the model's own heuristic, on the model's own names
-        return model.start(model, flights, fixed) if model.start is not None else {}
 
     units = dict(model.units)
     for bias in biases:
@@ -91,7 +101,7 @@ def extended(model: Model) -> Model:
         observe=observe,
         held={**model.held, **{e: 0.0 for e in extras}},
         roles={**model.roles, **{b: "bias" for b in biases}, **({GRADIENT: "density-gradient"} if variant else {})},
-        start=start if model.start is not None else None,
+        start=own_start(model),
         batch_start=None,
         density_variant=None,
         mach_variant=None,
