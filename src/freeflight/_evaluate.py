@@ -188,22 +188,38 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
     return jnp.where(flight_ok[:, None, None], observed, jnp.inf), whole
 
 
+def nearest(model: Model, observed, measured):
+    """`observed` ``(..., C)`` with each of the model's periodic channels
+    (`Model.periodic`) shifted by whole periods to the value nearest `measured`: a
+    roll angle read modulo 360 deg is compared with the integrated one that many
+    turns on. The shift is a constant of the unknowns (no derivative); a value that
+    is not finite is left as it is."""
+    if not model.periodic:
+        return observed
+    period = jnp.asarray([model.periodic.get(c, 0.0) for c in model.channel_names])
+    cyclic = period > 0
+    gap = (measured - observed) / jnp.where(cyclic, period, 1.0)
+    turns = jnp.where(cyclic & jnp.isfinite(gap), jnp.round(gap), 0.0)
+    return observed + jax.lax.stop_gradient(turns) * period
+
+
 def _observed(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
     """``(observed (n, S, C), whole)`` of n flights at their local unknowns ``(n, K)``
-    (coefficients then initial states)."""
+    (coefficients then initial states), periodic channels `nearest` the data."""
     model, integrator = evaluation.model, evaluation.integrator
     n_coef = len(model.coefficients)
     coefficients, initial = local[:, :n_coef], local[:, n_coef:]
     if shared:
-        return _solve_shared(model, integrator, coefficients, initial, data.x[0], data.constants, data.knots,
-                             data.splines, data.breaks, data.tolerance)
+        observed, whole = _solve_shared(model, integrator, coefficients, initial, data.x[0], data.constants,
+                                        data.knots, data.splines, data.breaks, data.tolerance)
+        return nearest(model, observed, data.measured), whole
 
     def one(c, y0, x, k, kn, sp, br, tol):
         return solve_flight(model, integrator, c, y0, x, k, kn, sp, br, tol)[1]
 
     observed = over_flights(one, coefficients, initial, data.x, data.constants, data.knots, data.splines,
                             data.breaks, data.tolerance)
-    return observed, jnp.asarray(True)
+    return nearest(model, observed, data.measured), jnp.asarray(True)
 
 
 def _flight_jacobians(evaluation: Evaluation, local, data: FlightArrays, shared: bool):
@@ -219,16 +235,17 @@ def _flight_jacobians(evaluation: Evaluation, local, data: FlightArrays, shared:
         model, integrator = evaluation.model, evaluation.integrator
         n_coef = len(model.coefficients)
 
-        def one(v, x, constants, knots, splines, breaks, tolerance):
+        def one(v, x, constants, knots, splines, breaks, tolerance, measured):
             def observed(v):
                 out = solve_flight(model, integrator, v[:n_coef], v[n_coef:], x, constants, knots, splines, breaks,
                                    tolerance)[1]
+                out = nearest(model, out, measured)
                 return out, out
 
             return jax.jacfwd(observed, has_aux=True)(v)
 
         jacobian, observed = over_flights(one, local, data.x, data.constants, data.knots, data.splines, data.breaks,
-                                          data.tolerance)
+                                          data.tolerance, data.measured)
         return observed, jacobian, jnp.asarray(True)
     if evaluation.jacobian == "forward":
         def shifted(d):

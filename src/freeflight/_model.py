@@ -177,6 +177,11 @@ class Model:
     - `check_data`: optional ``check_data(model, flight)`` raising a one-line
       `DataError` (naming the flight and station) for data the model cannot mean,
       e.g. times of arrival that decrease down the range.
+    - `periodic`: ``{channel: period}`` for channels measured modulo a period (a
+      roll angle read from painted pins, 0-360 deg): the fit compares each measured
+      value with the model's value shifted by whole periods to the nearest one
+      (`freeflight._evaluate.nearest`); `synthesize` wraps such channels into
+      ``[-period/2, period/2)``.
 
     The functions are traced once when the model is built (`jax.eval_shape` on
     scalar placeholders: no compilation, a few milliseconds): `vector_field`, `observe` and `density_variant` (whose ``coef`` also
@@ -212,6 +217,7 @@ class Model:
     mach_variant: Callable | None = None
     length_unit: str | None = None
     mach_laws: Callable | None = None
+    periodic: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -229,6 +235,7 @@ class Model:
         set_("held", _frozen({k: float(v) for k, v in dict(self.held).items()}))
         set_("roles", _frozen(self.roles))
         set_("units", _frozen(self.units))
+        set_("periodic", _frozen({k: float(v) for k, v in dict(self.periodic).items()}))
         self._validate()
         check_functions(self)
 
@@ -260,6 +267,10 @@ class Model:
         for channel in self.optional:
             if channel not in self.channel_names:
                 raise ModelError(f"{where}: optional channel {channel!r} is not a channel")
+        for channel, period in self.periodic.items():
+            if channel not in self.channel_names or not period > 0:
+                raise ModelError(f"{where}: periodic channel {channel!r} must be a channel with a positive period, "
+                                 f"got {period:g}")
         for state in self.unbounded:
             if state not in self.states:
                 raise ModelError(f"{where}: unbounded state {state!r} is not a state")

@@ -62,6 +62,8 @@ def synthesize(
       mapping ``{channel: sd}`` gives each channel its own (channels left out: 0),
       e.g. a spark range's ``{"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1,
       "psi": 0.1}``.
+      A periodic channel (`Model.periodic`, a roll angle) is then wrapped into
+      ``[-period/2, period/2)``, as it is read.
     - `seed`: seed of the noise (`numpy.random.default_rng`); same seed, same data.
     - `constants`: known per-flight constants, ``{"Ix_Iy": 0.6}``.
     - `profiles`: known profiles, each a callable ``f(x) -> values``, ``(x_knots,
@@ -122,6 +124,8 @@ def synthesize(
             raise SimulationError(f"synthesize: flight {name} ({given_values}): {error}") from None
         columns = {c: motion[c] + (rng.normal(0.0, sd[c], x.size) if sd[c] > 0 else 0.0)
                    for c in model.channel_names}
+        for channel, period in model.periodic.items():  # read modulo its period, as a range reads roll
+            columns[channel] = (columns[channel] + period / 2) % period - period / 2
         columns.update({c: np.full(x.size, v) for c, v in columns_constant.items()})
         columns.update(columns_profile)
         out.append(Flight(name, x, columns))
