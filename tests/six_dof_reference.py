@@ -74,12 +74,14 @@ def loads_of(c, k):
 
 
 def six_dof(values, constants, stations, rtol=1e-12, atol=1e-13):
-    """``{t, y, z, theta, psi}`` at the stations (m) for the unknowns of `six-dof`."""
+    """``{t, y, z, theta, psi, phi}`` at the stations (m) for the unknowns of `six-dof`
+    (``phi0`` of `six-dof-roll` defaults to 0; ``phi`` is the quaternion's roll angle
+    of the yaw-pitch-roll sequence, in (-180, 180] deg)."""
     c, k = values, constants
     m, ix, iy = k["mass"], k["Ix"], k["Iy"]
     g = values.get("g", G)
     theta, psi = values["theta0"] * DEG, values["psi0"] * DEG
-    q0 = quaternion_of(psi, theta)
+    q0 = quaternion_of(psi, theta, values.get("phi0", 0.0) * DEG)
     R0 = rotation(q0)
     e0 = R0[:, 0]
     u0 = values["u0"]
@@ -119,16 +121,18 @@ def six_dof(values, constants, stations, rtol=1e-12, atol=1e-13):
     t_end = 1.5 * stations[-1] / u0 + 0.01
     solution = solve_ivp(rhs, (0.0, t_end), y0, method="DOP853", rtol=rtol, atol=atol, dense_output=True)
     assert solution.success, solution.message
-    out = {name: [] for name in ("t", "y", "z", "theta", "psi")}
+    out = {name: [] for name in ("t", "y", "z", "theta", "psi", "phi")}
     for x in stations:
         time = 0.0 if x == 0 else brentq(lambda s: solution.sol(s)[1] - x, 0.0, t_end, xtol=1e-15, rtol=1e-15)
         s = solution.sol(time)
-        e = rotation(s[7:11])[:, 0]
+        R = rotation(s[7:11])
+        e = R[:, 0]
         out["t"].append(values["t0"] + time)
         out["y"].append(s[2])
         out["z"].append(s[3])
         out["theta"].append(np.arcsin(-e[2]) / DEG)
         out["psi"].append(np.arctan2(e[1], e[0]) / DEG)
+        out["phi"].append(np.arctan2(R[2, 1], R[2, 2]) / DEG)
     return {name: np.array(v) for name, v in out.items()}
 
 

@@ -68,3 +68,33 @@ def test_channels_may_be_missing_at_stations_and_altogether(shot):
     positions_only = ff.fit("point-mass", [shot.replace(columns=columns)], noise={"t": 1e-6, "y": 5e-4, "z": 5e-4},
                             max_iterations=1)
     assert positions_only.n_observations == 3 * 20
+
+
+def test_a_twist_of_zero_is_refused(shot):
+    with pytest.raises(ff.DataError, match=r"shot 'shot7': column 'twist' .* must be finite and non-zero"):
+        _fit(shot.with_columns(twist=0.0))
+
+
+def test_roll_angles_that_six_dof_does_not_fit_are_named(shot):
+    with pytest.warns(UserWarning, match=r"roll angles 'phi'.*'six-dof-roll' fits them"):
+        _fit(shot.with_columns(phi=np.zeros(shot.n_stations)))
+
+
+def test_periodic_channel_is_compared_to_the_nearest_turn():
+    """A roll read modulo 360 deg: the residual is to the integrated roll shifted by
+    whole turns to the nearest; its derivative is the roll's own."""
+    import jax.numpy as jnp
+
+    from freeflight._evaluate import nearest
+
+    model = ff.models.get("six-dof-roll")
+    c = model.channel_names.index("phi")
+    observed = np.zeros((1, 3, len(model.channel_names)))
+    observed[0, :, c] = [10.0, 3610.0, -725.0]
+    measured = np.zeros_like(observed)
+    measured[0, :, c] = [-200.0, 5.0, 0.0]
+    shifted = np.asarray(nearest(model, jnp.asarray(observed), jnp.asarray(measured)))
+    np.testing.assert_allclose(shifted[0, :, c], [10.0 - 360.0, 10.0, -5.0])
+    np.testing.assert_array_equal(np.delete(shifted, c, axis=2), np.delete(observed, c, axis=2))
+    observed[0, 0, c] = np.inf  # a failed integration stays failed
+    assert np.isinf(np.asarray(nearest(model, jnp.asarray(observed), jnp.asarray(measured)))[0, 0, c])

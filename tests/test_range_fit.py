@@ -17,14 +17,20 @@ import pytest
 import freeflight as ff
 from freeflight.models import point_mass, six_dof
 
-NOISE = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1}
+NOISE = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1, "phi": 1.0}
 COEFFICIENTS = ("CX0", "CX2", "CNa", "Cma", "Cmq", "CYpa", "Cnpa", "Clp")
 
 
-def programme(seed, shots=5, values=six_dof.TRUTH, speeds=None, model="six-dof"):
+#: The gun of the programmes: calibers per turn of the rifling (the spin follows the speed).
+TWIST = 2 * np.pi * 920.0 / (12000.0 * six_dof.SHELL["diameter"])
+
+
+def programme(seed, shots=5, values=six_dof.TRUTH, speeds=None, model="six-dof", stations=50, length=150.0):
     """Shots of one projectile: launch speeds, angles, rates and spins scattered as a
-    gun scatters them (the spin follows the speed: one twist)."""
+    gun scatters them (the spin follows the speed: one twist); with a roll, the
+    pins' roll at the muzzle anywhere."""
     rng = np.random.default_rng(1000 + seed)
+    roll = np.random.default_rng(2000 + seed).uniform(-180, 180, shots)  # apart: the other draws as before
     per = []
     for k in range(shots):
         u0 = (speeds[k] if speeds is not None else 920.0) + rng.uniform(-20, 20)
@@ -32,10 +38,10 @@ def programme(seed, shots=5, values=six_dof.TRUTH, speeds=None, model="six-dof")
                     "dtheta0": rng.uniform(-0.15, 0.15), "dpsi0": rng.uniform(-0.15, 0.15),
                     "p0": 12000.0 * u0 / 920.0 + rng.uniform(-300, 300), "v0": rng.uniform(-1, 1),
                     "w0": rng.uniform(-1, 1), "t0": rng.uniform(0, 2e-3), "y0": rng.uniform(-5e-3, 5e-3),
-                    "z0": rng.uniform(-5e-3, 5e-3)})
+                    "z0": rng.uniform(-5e-3, 5e-3), "phi0": roll[k]})
     model = ff.models.get(model)
     per = [{k: v for k, v in shot.items() if k in model.parameters} for shot in per]
-    return ff.synthesize(model, values, stations=50, length=150.0, first=2.0, flights=shots,
+    return ff.synthesize(model, values, stations=stations, length=length, first=2.0, flights=shots,
                          constants={k: six_dof.SHELL[k] for k in model.constants}, noise=_noise(model), seed=seed,
                          per_flight=per)
 
@@ -55,9 +61,9 @@ def fitted():
     return _fit("six-dof", programme(0))
 
 
-@pytest.mark.parametrize("seed", [0, 7, 23])
-def test_five_shot_programme_recovers_the_coefficients(seed, fitted):
-    result = fitted if seed == 0 else _fit("six-dof", programme(seed))
+def check_recovered(result):
+    """The issue's bounds: CX0 within 0.5%, Cma within 1%, Cmq within 10%, every
+    coefficient within 3.5 of its standard errors, the normalised sd near 1."""
     assert result.converged, result.message
     assert 0.85 < result.sd < 1.15  # normalised: the noise is known
     value = {n: result.parameters[n].value for n in COEFFICIENTS}
@@ -68,6 +74,43 @@ def test_five_shot_programme_recovers_the_coefficients(seed, fitted):
     for name in COEFFICIENTS:
         z = (value[name] - truth[name]) / result.parameters[name].stderr
         assert abs(z) < 3.5, (name, value[name], truth[name], z)
+
+
+@pytest.mark.parametrize("seed", [0, 7, 23])
+def test_five_shot_programme_recovers_the_coefficients(seed, fitted):
+    check_recovered(fitted if seed == 0 else _fit("six-dof", programme(seed)))
+
+
+def test_aliased_stations_with_the_guns_twist():
+    """25 stations over 200 m: 8.3 m apart against the fast arm's 9.1 m wavelength, so
+    the stations show the arm at an alias. The rifling's twist (a column) picks the
+    alias pair that agrees with its spin (before: Cma off by more than its size)."""
+    flights = ff.Flights([f.with_columns(twist=TWIST) for f in programme(1, shots=3, stations=25, length=200.0)])
+    check_recovered(_fit("six-dof", flights))
+
+
+def test_aliased_stations_without_the_twist_are_judged_by_full_fits():
+    """Without the twist, the aliases that fit the swerve better than the pencil's
+    pair are each fitted in full; the best fit wins (seed 1 chose a wrong alias by
+    the start's residual alone: Cma -221%); the choice is said."""
+    with pytest.warns(UserWarning, match=r"fast arm .* fewer than two times a cycle: the start chose among \d aliases"):
+        result = _fit("six-dof", programme(1, shots=3, stations=25, length=200.0))
+    check_recovered(result)
+
+
+def test_roll_programme_measures_the_spin_and_its_damping():
+    """`six-dof-roll`: painted-pin roll read modulo 360 deg to 1 deg. The start reads
+    each shot's spin and the spin damping from the roll's phase law; the fit
+    compares each roll with the integrated one (~300 turns on) shifted by whole
+    turns to the nearest."""
+    flights = programme(0, shots=3, model="six-dof-roll")
+    assert np.all(np.abs(flights[0].columns["phi"]) <= 180.0)  # read modulo a turn
+    result = _fit("six-dof-roll", flights)
+    check_recovered(result)
+    clp = result.parameters["Clp"]
+    assert abs(clp.value / six_dof.TRUTH["Clp"] - 1) < 0.01 and clp.stderr < 0.005 * abs(clp.value)
+    residual = np.concatenate([r["phi"] for r in result.residuals.values()])
+    assert np.sqrt(np.nanmean(residual**2)) < 1.3  # the pins' noise, not whole turns
 
 
 def test_drag_linear_in_mach_across_launch_speeds():

@@ -37,6 +37,24 @@ def test_six_dof_matches_independent_integration(values, constants, x):
         np.testing.assert_allclose(ours[channel], theirs[channel], rtol=0, atol=ATOL[channel], err_msg=channel)
 
 
+def wrapped(degrees):
+    """Angles in degrees brought into [-180, 180)."""
+    return (np.asarray(degrees) + 180.0) % 360.0 - 180.0
+
+
+@pytest.mark.parametrize("values, constants, x", CASES)
+def test_six_dof_roll_matches_the_quaternion_of_the_independent_integration(values, constants, x):
+    """`six-dof-roll` integrates ``phi' = p + psi' sin(theta)``; the reference rolls a
+    quaternion with Euler's equations and reads the roll of its rotation matrix. The
+    spin-stabilised shell turns ~300 times over the range."""
+    values = {**values, "phi0": 25.0}
+    ours = ff.simulate("six-dof-roll", values, x, constants=constants, integrator=TIGHT)
+    theirs = ref.six_dof(values, constants, x)
+    np.testing.assert_allclose(wrapped(ours["phi"] - theirs["phi"]), 0.0, atol=1e-6)
+    for channel in CHANNELS:  # and the rest is six-dof's
+        np.testing.assert_allclose(ours[channel], theirs[channel], rtol=0, atol=ATOL[channel], err_msg=channel)
+
+
 def test_six_dof_at_the_default_integrator_is_inside_range_noise():
     """The default tolerances (1e-6) integrate a 150 m flight to a tenth of a spark
     range's noise or better."""
@@ -120,6 +138,21 @@ def test_six_dof_sensitivities_match_finite_differences_of_the_independent_integ
                 continue
             error = np.abs(partials[channel][name] - difference).max() / scale
             assert error < 1e-4, f"d{channel}/d{name}: relative error {error:.1e}"
+
+
+def test_roll_sensitivities_match_finite_differences_of_the_independent_integration():
+    """d phi / d (spin, its damping, pitch, initial roll) of `six-dof-roll` against
+    central differences of the reference's quaternion roll."""
+    values = {**TRUTH, "phi0": 25.0}
+    x = np.linspace(0.0, 80.0, 11)
+    _, partials = ff.jacobian("six-dof-roll", values, x, constants=SHELL, integrator=TIGHT)
+    for name in ("p0", "Clp", "theta0", "phi0"):
+        step = 1e-5 * max(abs(values[name]), 1e-2)
+        up = ref.six_dof({**values, name: values[name] + step}, SHELL, x, rtol=1e-11, atol=1e-12)
+        down = ref.six_dof({**values, name: values[name] - step}, SHELL, x, rtol=1e-11, atol=1e-12)
+        difference = wrapped(up["phi"] - down["phi"]) / (2 * step)
+        error = np.abs(partials["phi"][name] - difference).max() / np.abs(difference).max()
+        assert error < 1e-4, f"dphi/d{name}: relative error {error:.1e}"
 
 
 def test_small_yaw_swerve_follows_linear_theory():

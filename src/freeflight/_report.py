@@ -109,11 +109,16 @@ def figure_flight(result, flight: str, *, length_unit: str = "ft"):
     figure = _new_figure(7.0, 2.2 + 1.6 * len(channels))
     axes = figure.subplots(len(channels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, channel in zip(axes, channels):
-        measured = record.columns[channel]
-        ax.plot(curve["x"], curve[channel], color="C0", lw=1.4, label="fitted")
+        measured, fitted, label = record.columns[channel], curve[channel], channel
+        if channel in model.periodic:  # a roll many turns on: both less the fitted uniform turning
+            measured = np.interp(record.x, curve["x"], fitted) + result.residuals[flight][channel]
+            trend = np.polyfit(curve["x"], fitted, 1)
+            measured, fitted = measured - np.polyval(trend, record.x), fitted - np.polyval(trend, curve["x"])
+            label = f"{channel} - {trend[0]:.4g} {channel_unit(model, channel)}/{length_unit} × x"
+        ax.plot(curve["x"], fitted, color="C0", lw=1.4, label="fitted")
         ax.plot(record.x, measured, "o", ms=4, color="C3", mfc="none", mew=1.2, label="measured")
         ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.set_ylabel(_with_unit(channel, channel_unit(model, channel)))
+        ax.set_ylabel(_with_unit(label, channel_unit(model, channel)))
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8, frameon=False, ncols=2)
     axes[-1].set_xlabel(_with_unit("distance x", length_unit))

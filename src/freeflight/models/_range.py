@@ -169,6 +169,7 @@ def check_data(model, flight) -> None:
     naming the shot and the station:
 
     - the known constants positive (mass, inertias, diameter, density, speed of sound);
+    - the optional ``twist`` (calibers per turn of the rifling) finite and non-zero;
     - at least one of the model's channels in the data;
     - the time of arrival increasing down the range;
     - no station with a position (y, z) but no time of arrival;
@@ -183,6 +184,16 @@ def check_data(model, flight) -> None:
             value = np.asarray(flight.columns[name], dtype=float)
             if np.any(np.isfinite(value) & (value <= 0)):
                 raise DataError(f"{where}: known constant {name!r} must be positive, got {value[value <= 0][0]:g}")
+    if "twist" in flight.columns:  # optional: the rifling, which the six-dof start reads
+        twist = np.asarray(flight.columns["twist"], dtype=float)
+        if np.any(twist == 0) or np.any(np.isinf(twist)):
+            raise DataError(f"{where}: column 'twist' (calibers per turn of the rifling, negative left-handed) "
+                            f"must be finite and non-zero, got {twist[(twist == 0) | np.isinf(twist)][0]:g}")
+    if "phi" in flight.columns and "phi" not in model.channel_names:
+        import warnings
+
+        warnings.warn(f"the data carry roll angles 'phi', which model {model.name!r} does not fit; "
+                      "model 'six-dof-roll' fits them", stacklevel=2)
     present = [c for c in model.channel_names if c in flight.columns]
     if not present:
         raise DataError(f"{where}: none of the channels {', '.join(model.channel_names)} of model {model.name!r} "

@@ -52,12 +52,10 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
-import numpy as np
 
 from .._model import Example, Model, scaled_coefficients
-from .._interpolate import spline_coefficients
-from .._start import matrix_pencil, mode_amplitudes
 from . import _range
+from ._six_dof_start import six_dof_start
 
 COEFFICIENTS = ("CX0", "CX2", "CNa", "Cma", "Cmq", "CYpa", "Cnpa", "Clp", "g")
 STATES = ("t", "y", "z", "u", "v", "w", "ax", "ay", "az", "hx", "hy", "hz")
@@ -89,8 +87,9 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def make_vector_field(laws):
-    """The equations above with the coefficients of `laws` read at the local Mach number."""
+def make_vector_field(laws, roll=False):
+    """The equations above with the coefficients of `laws` read at the local Mach
+    number; with `roll`, also the roll angle ``phi`` (`roll_rate`)."""
 
     def six_dof(x, state, coef, inputs):
         m, ix, iy, d = inputs["mass"], inputs["Ix"], inputs["Iy"], inputs["diameter"]
@@ -129,9 +128,21 @@ def make_vector_field(laws):
             out[name] = da[i] / u
         for i, name in enumerate(("hx", "hy", "hz")):
             out[name] = moment[i] / iy / u
+        if roll:
+            out["phi"] = roll_rate(e, da, norm, spin) / u
         return out
 
     return six_dof
+
+
+def roll_rate(e, da, norm, spin):
+    """``d phi / dt = p + psi' sin(theta)``: the rate of the roll angle of the aerospace
+    yaw-pitch-roll sequence (``p = phi' - psi' sin(theta)`` about the body axis), with
+    ``psi' = (e_X e_Y' - e_Y e_X') / (e_X^2 + e_Y^2)``, ``e' = (h x a) / |a|`` and
+    ``sin(theta) = -e_Z``."""
+    de = tuple(c / norm for c in da)
+    psi_rate = (e[0] * de[1] - e[1] * de[0]) / (e[0] ** 2 + e[1] ** 2)
+    return spin - psi_rate * e[2]
 
 
 def axis(theta, psi):
@@ -153,6 +164,8 @@ def initial_state(ic, coef, inputs):
     state = {"t": ic["t0"], "y": ic["y0"], "z": ic["z0"], "u": ic["u0"], "v": ic["v0"], "w": ic["w0"]}
     state.update({n: e[i] for i, n in enumerate(("ax", "ay", "az"))})
     state.update({n: spin * e[i] + w_t[i] for i, n in enumerate(("hx", "hy", "hz"))})
+    if "phi0" in ic:
+        state["phi"] = ic["phi0"] * DEG
     return state
 
 
@@ -162,272 +175,57 @@ def observe(x, state, coef, inputs):
     norm = jnp.sqrt(_dot(a, a))
     theta = jnp.arcsin(jnp.clip(-a[2] / norm, -1.0, 1.0))
     psi = jnp.arctan2(a[1], a[0])
-    return {"t": state["t"], "y": state["y"], "z": state["z"], "theta": theta / DEG, "psi": psi / DEG}
+    out = {"t": state["t"], "y": state["y"], "z": state["z"], "theta": theta / DEG, "psi": psi / DEG}
+    if "phi" in state:
+        out["phi"] = state["phi"] / DEG
+    return out
 
 
-# -- starting values -----------------------------------------------------------------------
-
-
-def six_dof_start(model, flights, fixed):
-    """Starting values from the data of each shot (no guess):
-
-    - drag, ``t0`` and ``u0`` from a quadratic fit of the time of arrival
-      (`_range.time_of_flight_start`);
-    - the angular motion as two rotating modes of ``xi = psi + i theta`` (gravity's
-      turn of the path removed): their exponents by a matrix pencil per shot, then
-      the median over the shots (the exponents per unit distance depend on the spin
-      per unit distance and the static moment, which a programme's shots share; the
-      median passes over a shot whose motion is too small for its own pencil); each
-      shot's initial angles and rates from a linear fit at those exponents. Linear
-      theory's ``phi_f phi_s = M`` and ``phi_f + phi_s = -P`` give Cma and the spin,
-      the sum of the damping rates the damping (Cmq, after the normal force's share);
-    - the normal force from the swerve: ``y'' = k_N (psi - psi_path)``, ``z'' = g/u^2 -
-      k_N (theta - theta_path)``, ``k_N = rho S CNa / (2 m)``, a linear fit of the
-      positions against the twice-integrated angles;
-    - ``y0``, ``z0``, ``v0``, ``w0`` from the same fits; CX2, CYpa, Cnpa and Clp start
-      at 0 (small effects; the fit's first corrections find them).
-
-    Shared coefficients are the medians over the shots; a Mach law starts flat at
-    that value.
-    """
-    shots = [s for s in (_guarded(_timed, f) for f in flights) if s is not None]
-    if not shots:
-        return {}
-    pencils = [s["modes"] for s in shots if s.get("modes") is not None]
-    if pencils:
-        modes = np.median(np.real(pencils), axis=0) + 1j * np.median(np.imag(pencils), axis=0)
-        for shot in shots:
-            if shot.get("angles") is not None:
-                shot.update(_guarded(_angular, shot, modes) or {})
-    for shot in shots:
-        shot.update(_guarded(_swerve, shot) or {})
-    start = {}
-    for name in ("CX0", "CNa", "Cma", "Cmq"):
-        values = [s[name] for s in shots if np.isfinite(s.get(name, np.nan))]
-        if values:
-            value = float(np.median(values))
-            start.update({n: value for n in _names_of(model, name)})
-    for name in ("CX2", "CYpa", "Cnpa", "Clp"):
-        if not any(n in start for n in _names_of(model, name)):
-            start.update({n: 0.0 for n in _names_of(model, name)})
-    for s in shots:
-        start.update({f"{n}[{s['flight']}]": s[n] for n in INITIAL if n in s and np.isfinite(s[n])})
-    return start
-
-
-def _names_of(model, name):
-    """The unknowns of coefficient `name` in `model`: itself or its Mach-law knot values."""
-    if name in model.coefficients:
-        return (name,)
-    return tuple(c for c in model.coefficients if c.startswith(name + "_") and c[len(name) + 1:].isdigit())
-
-
-def _guarded(function, *args):
-    """`function(*args)`, or None where the numbers of absurd data fail: one shot's
-    failure leaves the others' estimates."""
-    try:
-        return function(*args)
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError, KeyError):
-        return None
-
-
-def _series(flight, channel):
-    if channel not in flight.columns:
-        return np.zeros(0), np.zeros(0)
-    values = flight.columns[channel]
-    given = np.isfinite(values)
-    return flight.x[given], values[given]
-
-
-def _timed(flight):
-    """One shot's time-of-flight start and, where the angles allow, its own pencil's
-    two modes (fast first)."""
-    x_t, t = _series(flight, "t")
-    if len(x_t) < 4:
-        return None
-    constants = {n: flight.constant(n) for n in ("mass", "Ix", "Iy", "diameter", "rho")}
-    t0, u0, cx0 = _range.time_of_flight_start(x_t, t, constants["mass"], constants["diameter"], constants["rho"])
-    shot = {"flight": flight.name, "flight_data": flight, "k": constants, "t0": t0, "u0": u0, "CX0": cx0,
-            "v0": 0.0, "w0": 0.0, "y0": 0.0, "z0": 0.0, "p0": 0.0, "theta0": 0.0, "psi0": 0.0, "dtheta0": 0.0,
-            "dpsi0": 0.0, "angles": None, "modes": None}
-    x_a, theta = _series(flight, "theta")
-    x_b, psi = _series(flight, "psi")
-    both = np.intersect1d(x_a, x_b)
-    if len(both) >= 8:
-        path_turn = _range.G * both / u0**2 / DEG  # gravity turns the path down (deg)
-        xi = np.interp(both, x_b, psi) + 1j * (np.interp(both, x_a, theta) + path_turn)
-        shot["angles"] = (both, xi)
-        exponents = _guarded(matrix_pencil, *_uniform(both, xi), 3)
-        if exponents is not None and np.all(np.isfinite(exponents)):
-            constant = int(np.argmin(np.abs(exponents)))
-            modes = np.array([exponents[j] for j in range(3) if j != constant])
-            modes = _best_pair(both, xi, modes)
-            shot["modes"] = modes[np.argsort(-np.abs(modes.imag))]
-    return shot
-
-
-#: The grid on which `_best_pair` searches the second mode: frequencies (fractions of
-#: the anchor's) and damping rates (1/m).
-PAIR_FREQUENCIES = np.linspace(-1.0, 1.0, 201)
-PAIR_DAMPINGS = np.linspace(0.0, 0.05, 11)
-
-
-def _best_pair(x, xi, modes):
-    """The two modes of the angular motion, robust to a pencil that misses the weaker
-    one (a shot whose slow arm is small next to the noise): each pencil mode in turn
-    is the anchor, the other is searched on a grid of frequencies (up to the
-    anchor's, either sense) and damping rates, the amplitudes of the anchor, the
-    searched mode and a constant fitted linearly; the pair of least residual wins
-    (the pencil's own pair among them)."""
-    best, best_ssr = modes, _pair_ssr(x, xi, modes[None])[0]
-    for anchor in modes:
-        grid = (-PAIR_DAMPINGS[:, None] + 1j * abs(anchor.imag) * PAIR_FREQUENCIES[None, :]).ravel()
-        grid = grid[np.abs(grid.imag - anchor.imag) > 0.05 * abs(anchor.imag)]
-        grid = grid[np.abs(grid.imag) > 1e-3 * abs(anchor.imag)]
-        pairs = np.stack([np.full(grid.shape, anchor), grid], axis=1)
-        ssr = _pair_ssr(x, xi, pairs)
-        k = int(np.argmin(ssr))
-        if ssr[k] < best_ssr:
-            best, best_ssr = pairs[k], ssr[k]
-    return best
-
-
-def _pair_ssr(x, xi, pairs):
-    """Residual sums of squares of `xi` against ``a exp(l1 x) + b exp(l2 x) + c`` for
-    every pair ``(G, 2)`` of exponents (normal equations, all pairs at once)."""
-    u = x - x[0]
-    basis = np.concatenate([np.exp(pairs[:, None, :] * u[None, :, None]), np.ones((len(pairs), len(u), 1))], axis=2)
-    gram = np.einsum("gsi,gsj->gij", basis.conj(), basis)
-    rhs = np.einsum("gsi,s->gi", basis.conj(), xi)
-    with np.errstate(all="ignore"):
-        coef = np.linalg.solve(gram + 1e-12 * np.eye(3), rhs[..., None])[..., 0]
-    fitted = np.einsum("gsi,gi->gs", basis, coef)
-    ssr = np.sum(np.abs(xi[None, :] - fitted) ** 2, axis=1)
-    return np.where(np.isfinite(ssr), ssr, np.inf)
-
-
-def _angular(shot, modes):
-    """Linear theory of the angular motion (McCoy ch. 10, in distance) at the shared
-    `modes`: Cma, Cmq (moment share), the spin, and the shot's initial angles and rates
-    from the amplitudes of the two modes and a constant."""
-    k, u0 = shot["k"], shot["u0"]
-    iy, ix, d, rho = k["Iy"], k["Ix"], k["diameter"], k["rho"]
-    area = _range.reference_area(d)
-    frequencies, dampings = modes.imag, -modes.real  # rad/m; 1/m, > 0 decaying
-    x, xi = shot["angles"]
-    amplitudes = mode_amplitudes(x, xi, np.concatenate([modes, [0.0]]))
-    xi0 = amplitudes.sum()
-    dxi0 = (amplitudes[:2] * modes).sum()
-    cmq_moment = -2.0 * iy * float(np.sum(dampings)) / (rho * area * d**2)
-    return {"Cma": 2.0 * iy * float(np.prod(frequencies)) / (rho * area * d),  # phi_f phi_s = M
-            "p0": -float(np.sum(frequencies)) * u0 * iy / ix,  # phi_f + phi_s = -P
-            "Cmq_moment": cmq_moment, "psi0": float(xi0.real), "theta0": float(xi0.imag),
-            "dpsi0": float(dxi0.real), "dtheta0": float(dxi0.imag) - _range.G / u0**2 / DEG,
-            "xi": (amplitudes, modes)}
-
-
-def _uniform(x, values):
-    """``(x - x0, values)`` on equally spaced stations: the data as they are where the
-    stations are (within 1% of a spacing), else a cubic spline through them (a
-    range's stations carry a few samples per fast cycle: linear interpolation would
-    lose it)."""
-    spacing = np.diff(x)
-    uniform = np.linspace(x[0], x[-1], len(x))
-    if np.max(np.abs(x - uniform)) <= 0.01 * np.mean(spacing):
-        return x - x[0], values
-    index = np.clip(np.searchsorted(x, uniform, side="right") - 1, 0, len(x) - 2)
-    dx = uniform - x[index]
-    parts = []
-    for component in (values.real, values.imag):
-        a, b, c, d = spline_coefficients(x, component)[index].T
-        parts.append(a + dx * (b + dx * (c + dx * d)))
-    return uniform - x[0], parts[0] + 1j * parts[1]
-
-
-def _swerve(shot):
-    """``y0, v0, z0, w0`` and CNa from the positions against the doubly integrated
-    angles of the modal fit (`_angular`); then Cmq, the damping rates less the normal
-    force's share ``rho S (CNa - CX0) / (2 m)``."""
-    flight, u0, k = shot["flight_data"], shot["u0"], shot["k"]
-    m, rho, area = k["mass"], k["rho"], _range.reference_area(k["diameter"])
-    found = {}
-    x_y, y = _series(flight, "y")
-    x_z, z = _series(flight, "z")
-    modal = shot.get("xi")
-
-    def double_integral(x, component):
-        if modal is None:
-            return np.zeros_like(x)
-        amplitudes, modes = modal
-        # twice integrated from 0: sum a_j exp(l_j x) over the oscillating modes (the mean is the path)
-        value = np.sum([a * (np.exp(l * x) - 1.0 - l * x) / l**2 for a, l in zip(amplitudes[:2], modes)], axis=0)
-        return (value.real if component == "y" else value.imag) * DEG
-
-    rows, targets = [], []
-    for channel, xs, values, sign in (("y", x_y, y, 1.0), ("z", x_z, z, -1.0)):
-        if len(xs) < 4:
-            continue
-        drop = _range.G * xs**2 / (2 * u0**2) if channel == "z" else np.zeros_like(xs)
-        design = np.zeros((len(xs), 5))
-        offset = 0 if channel == "y" else 2
-        design[:, offset] = 1.0
-        design[:, offset + 1] = xs
-        design[:, 4] = sign * double_integral(xs, channel)
-        rows.append(design)
-        targets.append(values - drop)
-    if not rows:
-        return found
-    design, target = np.concatenate(rows), np.concatenate(targets)
-    used = np.any(design != 0, axis=0)
-    solution = np.zeros(5)
-    solution[used] = np.linalg.lstsq(design[:, used], target, rcond=None)[0]
-    found.update({"y0": solution[0], "v0": solution[1] * u0, "z0": solution[2], "w0": solution[3] * u0})
-    if used[4] and modal is not None:
-        found["CNa"] = float(2.0 * m * solution[4] / (rho * area))
-        if "Cmq_moment" in shot:  # the lift's share of the damping rates
-            found["Cmq"] = shot["Cmq_moment"] + k["Iy"] / (m * k["diameter"] ** 2) * (found["CNa"] - shot["CX0"])
-    elif "Cmq_moment" in shot:
-        found["Cmq"] = shot["Cmq_moment"]
-    return found
-
-
-def build(laws=None) -> Model:
+def build(laws=None, roll: bool = False) -> Model:
     """`six-dof` with the coefficients of `laws` (``{coefficient: Mach knots}``)
     varying with Mach number, piecewise linearly between the knots (two knots:
     linear in Mach); the knot values ``CX0_1``, ``CX0_2``, ... replace the coefficient
-    among the unknowns. ``build()`` is the catalog model."""
-    laws = _range.check_laws(laws, COEFFICIENTS[:-1], "six-dof")
+    among the unknowns. With `roll`, `six-dof-roll`: also the roll angle ``phi``
+    (deg, measured modulo 360: painted pins) as a state and a channel, and each
+    shot's ``phi0`` among the unknowns. ``build()`` is the catalog model."""
+    base = "six-dof-roll" if roll else "six-dof"
+    laws = _range.check_laws(laws, COEFFICIENTS[:-1], base)
     coefficients = _range.expand(COEFFICIENTS, laws)
     roles = {}
     for name, role in ROLES.items():
         roles[_range.mach_law_names(name, laws[name])[0] if name in laws else name] = role
-    field = make_vector_field(laws)
+    field = make_vector_field(laws, roll)
+    channels = CHANNELS + ("phi",) * roll
     return Model(
-        name=_range.law_name("six-dof", laws),
-        states=STATES,
+        name=_range.law_name(base, laws),
+        states=STATES + ("phi",) * roll,
         coefficients=coefficients,
         vector_field=field,
         density_variant=scaled_coefficients(field, [c for c in coefficients if c != "g"]),
-        channels=CHANNELS,
+        channels=channels,
         observe=observe,
         constants=CONSTANTS,
-        optional=CHANNELS,
+        optional=channels,
         check_data=_range.check_data,
         held={"g": _range.G},
         roles=roles,
         start=six_dof_start,
         initial=initial_state,
-        initial_names=INITIAL,
-        units=_range.law_units(UNITS, laws),
+        initial_names=INITIAL + ("phi0",) * roll,
+        units=_range.law_units({**UNITS, "phi": "deg", "phi0": "deg"} if roll else UNITS, laws),
         length_unit="m",
         mach_laws=_range.mach_laws_of(laws),
-        mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}),
+        mach_variant=lambda coefficient, reference: build({**laws, coefficient: _range.MachSlope(reference)}, roll),
+        periodic={"phi": 360.0} if roll else {},
+        unbounded=("phi",) * roll,
         description=(
             "Rigid axially symmetric projectile in six degrees of freedom (McCoy's formulation: body axis and "
             "angular momentum vectors), x down range, SI units; time, swerve and pitch/yaw fitted together."
+            + (" With the roll angle phi (painted pins, read modulo 360 deg) as a state and a channel." if roll
+               else "")
             + _range.law_description(laws)
         ),
-        example=EXAMPLE,
+        example=ROLL_EXAMPLE if roll else EXAMPLE,
     )
 
 
@@ -439,5 +237,8 @@ TRUTH = {"CX0": 0.30, "CX2": 4.0, "CNa": 2.8, "Cma": 2.0, "Cmq": -12.0, "CYpa": 
          "dtheta0": 0.05, "dpsi0": 0.08, "p0": 12000.0}
 EXAMPLE = Example(TRUTH, stations=50, length=150.0, first=2.0, constants=SHELL,
                   noise={"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1})
+#: The same shell with its roll read from painted pins to 1 deg.
+ROLL_EXAMPLE = Example({**TRUTH, "phi0": 30.0}, stations=50, length=150.0, first=2.0, constants=SHELL,
+                       noise={"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1, "phi": 1.0})
 
 MODEL = build()
