@@ -66,8 +66,7 @@ def fresh_process(csv: str, cache: str | None, call: str) -> dict:
     code = f"""
 import time, json, warnings
 t0 = time.perf_counter()
-import freeflight as ff
-{'ff.enable_compilation_cache(' + repr(cache) + ')' if cache else ''}
+import freeflight as ff  # the cache: FREEFLIGHT_CACHE below
 t1 = time.perf_counter()
 warnings.simplefilter("ignore")
 r = ff.{call}("pitch-cubic", ff.read_flights({csv!r}))
@@ -75,7 +74,8 @@ t2 = time.perf_counter()
 print(json.dumps({{"import_s": t1 - t0, "first_fit_s": t2 - t1, "total_s": t2 - t0}}))
 """
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")})
+                          env={**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"),
+                               "FREEFLIGHT_CACHE": cache or "off"})
     if done.returncode:
         raise RuntimeError(done.stderr[-2000:])
     return {"call": call, **json.loads(done.stdout.strip().splitlines()[-1])}

@@ -4,14 +4,9 @@ Most of the suite's time is XLA compiling the same few programs (the Gemini fit,
 batch, the diagnosis refits) in every process that needs them: the two pytest-xdist
 workers, the `freeflight` command run by the CLI tests, the notebook kernels. The
 run's first process to compile a program stores it in one folder
-(``$FREEFLIGHT_CACHE``, made here for the run, removed at its end); the others load
-it. The same as a user's `ff.enable_compilation_cache()` (on in the command).
-
-That call also makes equinox's runtime checks yield NaN instead of raising
-(``EQX_ON_ERROR=nan``: JAX never caches a program with host callbacks), so the suite
-runs freeflight as the command does. Python's default (checks raise) is still run by
-the subprocesses that do not enable the cache (the two-device test), and the whole
-suite passed in that mode before this file existed (2026-12-16, 836 tests).
+(``$FREEFLIGHT_CACHE``, made here for the run before freeflight is imported, removed
+at its end); the others load it. ``import freeflight`` turns the cache on in that
+folder, as it does for a user in ``~/.cache/freeflight/jax`` (`freeflight._cache`).
 """
 
 from __future__ import annotations
@@ -20,17 +15,13 @@ import os
 import shutil
 import tempfile
 
-import freeflight as ff
-
 _OWN = "FREEFLIGHT_TEST_CACHE_OWNER"
 
+if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get("FREEFLIGHT_CACHE"):
+    os.environ["FREEFLIGHT_CACHE"] = tempfile.mkdtemp(prefix="freeflight-test-cache-")
+    os.environ[_OWN] = str(os.getpid())  # the workers inherit both
 
-def pytest_configure(config):
-    if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get("FREEFLIGHT_CACHE"):
-        os.environ["FREEFLIGHT_CACHE"] = tempfile.mkdtemp(prefix="freeflight-test-cache-")
-        os.environ[_OWN] = str(os.getpid())  # the workers inherit both
-    if os.environ.get("FREEFLIGHT_CACHE", "").lower() not in ("off", "0", "no", "false"):
-        ff.enable_compilation_cache(os.environ["FREEFLIGHT_CACHE"])
+import freeflight  # noqa: E402,F401  (turns the cache on in that folder)
 
 
 def pytest_unconfigure(config):

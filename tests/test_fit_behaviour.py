@@ -137,7 +137,8 @@ def _window_jaxpr(problem, candidates, max_steps=20):
 def test_the_compiled_solve_keeps_its_log_without_a_host_callback():
     """A program with a host callback is never stored by JAX's persistent compilation
     cache; the iteration log lives in the loop's state instead. (equinox's runtime
-    checks are callbacks too: `enable_compilation_cache` turns them into NaNs.)"""
+    checks are callbacks too: freeflight traces its programs with them as NaNs,
+    `freeflight._cache.quiet_checks`.)"""
     flights = decay_flights()
     problem = ff.Problem.build(DECAY, flights)
     assert "debug_callback" not in _window_jaxpr(problem, problem.starting_values({"k": 1e-3})[None])

@@ -18,6 +18,10 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)  # fits run in float64
 
+from ._cache import enable_default as _enable_cache  # noqa: E402
+
+_enable_cache()  # compiled programs kept on disk: freeflight._cache (FREEFLIGHT_CACHE=off: not)
+
 from . import models as models  # noqa: E402
 from ._data import Flight as Flight, Flights as Flights  # noqa: E402
 from ._data import as_flights as as_flights, read_flights as read_flights, write_flights as write_flights  # noqa: E402
@@ -34,7 +38,8 @@ from ._errors import (  # noqa: E402
     UnitsWarning as UnitsWarning,
 )
 from ._fit import fit as fit, solve as solve  # noqa: E402
-from ._batch import BatchResult as BatchResult, enable_compilation_cache as enable_compilation_cache, fit_batch as fit_batch  # noqa: E402
+from ._batch import BatchResult as BatchResult, fit_batch as fit_batch  # noqa: E402
+from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
 from ._cpu import use_cpu_cores as use_cpu_cores  # noqa: E402
 from ._model import Model as Model  # noqa: E402
 from ._parameters import Layout as Layout  # noqa: E402

@@ -81,6 +81,7 @@ import numpy as np
 
 from ._errors import DataError, ParameterError
 from ._text import cell
+from ._cache import quiet_checks
 
 CONVENTIONS = {"qd/V": 1.0, "qd/2V": 2.0}
 _DEG2 = (180.0 / math.pi) ** 2
@@ -384,6 +385,7 @@ def coefficients(result, reference, *, convention: str = "qd/2V"):
     return _table(model.name, convention, [f.name for f in flights], per_flight, covariance, undetermined)
 
 
+@quiet_checks
 @functools.partial(jax.jit, static_argnums=0)
 def _convert(spec, theta, fixed, slots):
     """The converted values and their Jacobian with respect to the free unknowns

@@ -48,6 +48,7 @@ import optimistix as optx
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
 from ._evaluate import Evaluation, Frame, Member, Objective, local_values
+from ._cache import quiet_checks
 
 #: Phases of a slot.
 RANK, SOLVE, IDLE = range(3)
@@ -385,8 +386,8 @@ class _Program:
 
     def __init__(self, corrections: Corrections):
         self.corrections = corrections
-        self.window = eqx.filter_jit(functools.partial(_run_window, corrections))
-        self._idle = eqx.filter_jit(functools.partial(_idle_slots, corrections))
+        self.window = quiet_checks(eqx.filter_jit(functools.partial(_run_window, corrections)))
+        self._idle = quiet_checks(eqx.filter_jit(functools.partial(_idle_slots, corrections)))
         self._starts: dict = {}
 
     def start(self, window: Member):

@@ -45,6 +45,7 @@ from jax.custom_batching import custom_vmap
 
 from ._model import Model
 from ._simulate import FlightArrays, Integrator, blow_up_limit, controller, flight_functions, over_flights, solve_flight
+from ._cache import quiet_checks
 
 
 class Member(eqx.Module):
@@ -301,6 +302,7 @@ def _placed(theta, slots, data: FlightArrays, observed, local_jacobian, local: b
     return residuals, jacobian
 
 
+@quiet_checks
 @functools.partial(jax.jit, static_argnums=0)
 def _members(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_slots, data):
     """``(r (B, m), J (B, m, p))`` of B members at once: every flight of every member
@@ -398,12 +400,14 @@ class Objective(eqx.Module):
         return residuals, (residuals, jacobian)
 
 
+@quiet_checks
 @eqx.filter_jit
 def residuals_and_jacobian(evaluation: Evaluation, theta, member: Member):
     """``(r, dr/dtheta)`` of one member at theta (compiled once per shape)."""
     return evaluator(evaluation)(theta, member.fixed, member.coefficient_slots, member.initial_slots, member.data)
 
 
+@quiet_checks
 @eqx.filter_jit
 def observed(evaluation: Evaluation, theta, member: Member):
     """Observed channels ``(F, S, C)`` of one member at theta (``inf`` for a flight

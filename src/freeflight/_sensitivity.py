@@ -20,6 +20,7 @@ import numpy as np
 from ._interpolate import padded_spline
 from ._model import Model
 from ._simulate import Integrator, solve_flight
+from ._cache import quiet_checks
 
 
 def _single_flight_inputs(model, x, constants, profiles):
@@ -34,6 +35,7 @@ def _single_flight_inputs(model, x, constants, profiles):
     )
 
 
+@quiet_checks
 @eqx.filter_jit
 def _observed_and_jacobian(model, integrator, vector, x, constants, knots, splines):
     n_coef = len(model.coefficients)

@@ -26,6 +26,7 @@ from ._interpolate import evaluate_spline, padded_spline
 from ._interpolate import resolve as resolve_interpolation
 from ._model import Model, check_vector_field_output
 from ._tsit5 import UnrolledTsit5
+from ._cache import quiet_checks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,7 +265,7 @@ def over_flights(function, *arrays):
     return jax.vmap(function)(*arrays)
 
 
-_solve_flight = eqx.filter_jit(solve_flight)
+_solve_flight = quiet_checks(eqx.filter_jit(solve_flight))
 
 
 def simulate(

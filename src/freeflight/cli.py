@@ -760,19 +760,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> int:
-    """The ``freeflight`` console script: `main` with JAX's persistent compilation
-    cache on (``$FREEFLIGHT_CACHE`` or ``~/.cache/freeflight/jax``; set
-    ``FREEFLIGHT_CACHE=off`` to disable), so that every run after the first skips
-    most of the compilation of its fits."""
-    import os
-
-    if os.environ.get("FREEFLIGHT_CACHE", "").lower() not in ("off", "0", "no", "false"):
-        try:
-            from ._batch import enable_compilation_cache
-
-            enable_compilation_cache()
-        except OSError:  # an unwritable home: run uncached
-            pass
+    """The ``freeflight`` console script: `main`. JAX's persistent compilation cache
+    is on from ``import freeflight`` (``$FREEFLIGHT_CACHE`` or
+    ``~/.cache/freeflight/jax``; ``FREEFLIGHT_CACHE=off`` disables it), so every run
+    after the first skips most of the compilation of its fits."""
     return main()
 
 

@@ -11,11 +11,9 @@ through fixed slots on every device, with the numerical policy of every fit
 - `starts`: starting values (the single fit's, or the model's vectorised start);
 - `fit`: `fit_batch`: the queues (one per set of common stations, which then share
   one step sequence), rescues, and the results gathered;
-- `result`: `BatchResult`, `BatchFlight`;
-- `cache`: `enable_compilation_cache`.
+- `result`: `BatchResult`, `BatchFlight`.
 """
 
-from .cache import enable_compilation_cache as enable_compilation_cache
 from .fit import DEFAULT_CHUNK as DEFAULT_CHUNK, DEFAULT_CHUNK_ACCELERATOR as DEFAULT_CHUNK_ACCELERATOR
 from .fit import fit_batch as fit_batch
 from .plan import _guess_table as _guess_table, _plan as _plan
