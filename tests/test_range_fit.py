@@ -166,3 +166,13 @@ def test_the_report_draws_the_yaw_card(fitted, tmp_path):
     figure = _report.figure_crossplot(fitted, fitted.flights.names[0])
     axes = figure.axes[0]
     assert axes.get_xlabel() == "psi (deg)" and axes.get_ylabel() == "theta (deg)"
+
+
+def test_roll_at_sparse_stations_is_said_to_be_aliased():
+    """8.3 m between stations: the shell turns ~17 times between them, and spins 5.9%
+    apart read the same roll, while the start knows the spin to 5%: the start says so."""
+    flights = ff.Flights([f.with_columns(twist=TWIST)
+                          for f in programme(1, shots=2, model="six-dof-roll", stations=25, length=200.0)])
+    model = ff.models.get("six-dof-roll")
+    with pytest.warns(UserWarning, match=r"spins 5.9% apart read the same roll there"):
+        model.start(model, flights, {})

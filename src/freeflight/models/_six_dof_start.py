@@ -117,10 +117,9 @@ def _rolled(model, shot):
         return shot
     if found["aliased"]:
         warnings.warn(f"shot {shot['flight']!r}: the roll stations are up to {found['spacing']:.3g} m apart, in which "
-                      f"the spin turns the body {found['turns']:.3g} times: the roll tells the spin only to within "
-                      f"{100 * found['alias']:.2g}% (its aliases), finer than the angular motion gives it; the fit "
-                      "may end at an alias (fit six-dof without phi, or give stations closer together)",
-                      stacklevel=2)
+                      f"the body turns {found['turns']:.3g} times: spins {100 * found['alias']:.2g}% apart read the same "
+                      f"roll there, and the start knows the spin to {100 * ROLL_RATE_WITHIN:g}% only, so the fit may "
+                      "end at an alias (fit six-dof without phi, or give stations closer together)", stacklevel=2)
     return {**shot, **{n: found[n] for n in ("p0", "phi0", "Clp") if np.isfinite(found.get(n, np.nan))}}
 
 
@@ -160,7 +159,8 @@ def _roll(shot, omega):
     spacing = float(np.max(np.diff(x)))
     return {"coherence": float(np.abs(total)), "omega": rate, "p0": rate * u0,
             "phi0": float(np.angle(total)) / DEG, "Clp": clp, "aliased": band < ROLL_RATE_WITHIN * abs(omega),
-            "spacing": spacing, "turns": abs(rate) * spacing / (2 * math.pi), "alias": band / max(abs(rate), 1e-12)}
+            "spacing": spacing, "turns": abs(rate) * spacing / (2 * math.pi),
+            "alias": 2.0 * band / max(abs(rate), 1e-12)}
 
 
 _JUDGING = []  # set while `_judged` fits: the inner fits' own starts do not judge again
@@ -175,34 +175,22 @@ def _judged(model, flights, fixed, candidates):
     data best: aliases that the stations sample alike part only in the nonlinear
     motion (the arms' frequencies drift apart as the shot slows), which linear
     theory does not see but a fit does. Each candidate is fitted in full (up to
-    `JUDGE_STEPS` corrections; the first fit's per-channel sigmas, where it estimates
-    them, are the others' known ones; converged fits only) and scored by ``sum_c n_c log(SSR_c / n_c)`` over the channels c
-    (the likelihood with each channel's noise its own, whatever weights the fits
-    chose); the candidates as they are where none converges."""
+    `JUDGE_STEPS` corrections; the first fit's per-channel sigmas, where it
+    estimates them, are the others' known ones; converged fits only) and scored by
+    ``sum_c n_c log(SSR_c / n_c)`` over the channels c (the likelihood with each
+    channel's noise its own, whatever weights the fits chose); the candidates as
+    they are where none converges. A warning says what was chosen, and by how much."""
     if _JUDGING:
         return candidates
-    from .._data import Flights
-    from .._errors import FreeflightError
-    from .._fit import fit
-
-    freed = tuple(k for k in model.held if k not in fixed)
     scored, noise = [], None
-    _JUDGING.append(True)
-    try:
-        for start in candidates:
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    result = fit(model, Flights(list(flights)), fix=dict(fixed), free=freed, guess=start,
-                                 restart=False, check_integration=False, noise=noise, max_iterations=JUDGE_STEPS)
-            except (FreeflightError, ArithmeticError, ValueError, np.linalg.LinAlgError):
-                continue
-            if noise is None and result.noise_model == "per-channel":  # estimated once: the others' are known
-                noise = dict(result.noise)
-            if result.converged:
-                scored.append((_channel_likelihood(result), result))
-    finally:
-        _JUDGING.pop()
+    for start in candidates:
+        result = _inner_fit(model, flights, fixed, start, noise=noise, max_iterations=JUDGE_STEPS)
+        if result is None:
+            continue
+        if noise is None and result.noise_model == "per-channel":  # estimated once: the others' are known
+            noise = dict(result.noise)
+        if result.converged:
+            scored.append((_channel_likelihood(result), result))
     if not scored:
         return candidates
     scored.sort(key=lambda pair: pair[0])
@@ -210,9 +198,31 @@ def _judged(model, flights, fixed, candidates):
     spin = np.median([v for k, v in scored[0][1].values.items() if k.startswith("p0")])
     warnings.warn(f"the stations sample the fast arm of the angular motion fewer than two times a cycle: the start "
                   f"chose among {len(candidates)} aliases of it by fitting each ({len(scored)} converged; the best, "
-                  f"spin {spin:.4g} rad/s, ahead by {margin / 2:.3g} in log-likelihood{'' if margin > 20 else ', which is not decisive'}); "
-                  "a 'twist' column (calibers per turn) decides it", stacklevel=2)
+                  f"spin {spin:.4g} rad/s, ahead by {margin / 2:.3g} in log-likelihood"
+                  f"{'' if margin > 20 else ', which is not decisive'}); a 'twist' column (calibers per turn) decides it",
+                  stacklevel=2)
     return {k: v for k, v in scored[0][1].values.items() if k in scored[0][1].free}
+
+
+def _inner_fit(model, flights, fixed, start, **options):
+    """A fit of the start's own (`_judged`) from `start` alone: no integration
+    check, no warnings, no start of its own. None where it fails."""
+    from .._data import Flights
+    from .._errors import FreeflightError
+    from .._fit import fit
+
+    fixed = dict(fixed)
+    freed = tuple(k for k in model.held if k not in fixed)
+    _JUDGING.append(True)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return fit(model, Flights(list(flights)), fix=fixed, free=freed, guess=start, restart=False,
+                       check_integration=False, **options)
+    except (FreeflightError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
+    finally:
+        _JUDGING.pop()
 
 
 def _channel_likelihood(result) -> float:
