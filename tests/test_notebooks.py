@@ -67,10 +67,8 @@ SKIP_ALL = os.environ.get("FREEFLIGHT_SKIP_NOTEBOOKS") == "1"
 # Kernels compile mostly on one core each: two at a time halve the wall time on two cores.
 JOBS = int(os.environ.get("FREEFLIGHT_NOTEBOOK_JOBS", min(2, os.cpu_count() or 1)))
 KERNEL_ENV = {"FREEFLIGHT_NOTEBOOK_SMALL": "1", "JAX_PLATFORMS": "cpu"}
-# The kernels share the run's compilation cache (tests/conftest.py) when there is one,
-# as the command line would: set up before the first cell, invisibly to the notebook.
-KERNEL_STARTUP = ([f"--IPKernelApp.exec_lines=['import freeflight; freeflight.enable_compilation_cache()']"]
-                  if os.environ.get("FREEFLIGHT_CACHE", "off").lower() not in ("off", "0", "no", "false") else [])
+# The kernels inherit $FREEFLIGHT_CACHE (tests/conftest.py): their `import freeflight`
+# shares the run's compilation cache.
 
 
 async def _execute_all(names, folder):
@@ -80,8 +78,7 @@ async def _execute_all(names, folder):
         async with gate:
             notebook = nbformat.read(FOLDER / f"{name}.ipynb", as_version=4)
             client = nbclient.NotebookClient(notebook, timeout=600, kernel_name="python3",
-                                             resources={"metadata": {"path": str(folder)}},
-                                             extra_arguments=KERNEL_STARTUP)
+                                             resources={"metadata": {"path": str(folder)}})
             try:
                 await client.async_execute()  # raises CellExecutionError (cell and traceback) on any error
             except Exception as error:  # reported by the notebook's own test

@@ -41,8 +41,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable
 
     **Returns:** the folder used. Every compilation taking 0.1 s or more is stored,
     whatever its size (JAX's default keeps only those over 1 s); nothing is evicted
-    (remove the folder to clear it). Only XLA's compilation is saved: tracing the program in Python is
-    repeated by every process. Programs with other host callbacks (the iteration
+    (remove the folder to clear it). Only XLA's compilation is saved: tracing the
+    program in Python is repeated by every process. Programs with other host callbacks (the iteration
     log of `fit` with ``on_iteration``) still compile in every process.
     """
     from jax.experimental.compilation_cache import compilation_cache
@@ -54,11 +54,9 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     compilation_cache.reset_cache()  # a compile before this call would have fixed "no cache"
-    if cacheable_checks and "EQX_ON_ERROR" not in os.environ:
-        from equinox import _errors
-
-        if hasattr(_errors, "EQX_ON_ERROR"):  # read by equinox at trace time
-            _errors.EQX_ON_ERROR = "nan"
+    errors = _equinox_errors()
+    if cacheable_checks and errors is not None:
+        errors.EQX_ON_ERROR = "nan"
     return folder
 
 
@@ -74,19 +72,27 @@ def enable_default() -> pathlib.Path | None:
         return None
 
 
-@contextlib.contextmanager
-def _checks_as_nan():
+def _equinox_errors():
+    """equinox's module whose ``EQX_ON_ERROR`` its checks read at trace time; None
+    where the user set ``EQX_ON_ERROR`` in the environment (theirs wins) or this
+    equinox keeps it elsewhere."""
     from equinox import _errors
 
-    if "EQX_ON_ERROR" in os.environ or not hasattr(_errors, "EQX_ON_ERROR"):
+    return None if "EQX_ON_ERROR" in os.environ or not hasattr(_errors, "EQX_ON_ERROR") else _errors
+
+
+@contextlib.contextmanager
+def _checks_as_nan():
+    errors = _equinox_errors()
+    if errors is None:
         yield
         return
-    before = _errors.EQX_ON_ERROR
-    _errors.EQX_ON_ERROR = "nan"
+    before = errors.EQX_ON_ERROR
+    errors.EQX_ON_ERROR = "nan"
     try:
         yield
     finally:
-        _errors.EQX_ON_ERROR = before
+        errors.EQX_ON_ERROR = before
 
 
 def quiet_checks(function):

@@ -160,9 +160,11 @@ class Model:
       vector (`six-dof`'s body axis, from two angles). Without it the unknowns
       are the states' initial values ``s0``.
     - `initial_names`: the names of those unknowns (only with `initial`).
-    - `optional`: channels the data may lack altogether (a range that times its
-      stations but photographs no angle); the others must be columns, though any
-      value may be missing at a station.
+    - `optional`: channels a file may lack as columns (they are added as not
+      measured); any value of any channel may be missing at a station. A flight
+      with no value at all in a channel is still refused (`Problem` checks each
+      channel), so today an optional channel must be measured somewhere in every
+      flight: a known gap, docs/range.md.
     - `mach_laws`: optional ``mach_laws(coef, mach) -> {coefficient: (values,
       unknowns)}``, coefficients as functions of Mach number (with ``coef`` None:
       ``{coefficient: (label, unknowns)}``); the report draws them with their bands

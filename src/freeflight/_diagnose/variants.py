@@ -85,7 +85,6 @@ def extended(model: Model) -> Model:
             observed[channel_of_bias[bias]] = observed[channel_of_bias[bias]] + coef[bias]
         return observed
 
-
     units = dict(model.units)
     for bias in biases:
         channel = channel_of_bias[bias]

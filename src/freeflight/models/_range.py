@@ -28,6 +28,9 @@ from .._errors import ModelError
 #: Standard gravity, m/s^2 (held; fix ``g`` for another value or unit).
 G = 9.80665
 
+#: Radians per degree: the data's angles are in degrees.
+DEG = math.pi / 180.0
+
 #: The known per-shot constants both range models read (columns of the data).
 AIR = ("rho", "sound_speed")
 

@@ -18,7 +18,7 @@ from .._interpolate import spline_coefficients
 from .._start import matrix_pencil, mode_amplitudes
 from . import _range
 
-DEG = math.pi / 180.0
+DEG = _range.DEG
 
 
 def six_dof_start(model, flights, fixed):
@@ -129,9 +129,12 @@ def _roll(shot, omega):
     rate ``a / L`` within `ROLL_RATE_WITHIN` of `omega` (rad/m) and half the
     stations' alias spacing (the roll alias nearest `omega`), its change ``c = 2 b /
     (a L)`` (per m; ``omega(x) = omega0 exp(c x)``) within `ROLL_CHANGE_WITHIN` over
-    the range; a grid (a matrix product), then a finer one about its best. ``c = kappa + k``: the spin damping
-    ``kappa = rho S d^2 Clp / (2 Ix)`` and the drag's slowing ``k``. Returns the
-    coherence, ``omega`` = a / L, ``p0 = omega u0``, ``phi0`` (deg) and Clp."""
+    the range; a grid (a matrix product), then a finer one about its best. ``c =
+    kappa + k``: the spin damping ``kappa = rho S d^2 Clp / (2 Ix)`` and the drag's
+    slowing ``k``. Returns the coherence, ``omega`` = a / L, ``p0 = omega u0``,
+    ``phi0`` (deg), Clp, and whether the stations alias the roll within the search
+    (``aliased``, with the ``spacing``, the ``turns`` between stations and the
+    ``alias`` spacing of spins, relative)."""
     x, phi = _series(shot["flight_data"], "phi")
     if len(x) < 4:
         return None
@@ -139,10 +142,12 @@ def _roll(shot, omega):
     length = float(x[-1])
     s = x / length
     z = np.exp(1j * phi * DEG)
-    band = math.pi / float(np.max(np.diff(x)))  # half the roll rates' alias spacing
+    spacing = float(np.max(np.diff(x)))
+    band = math.pi / spacing  # half the roll rates' alias spacing
+    area = _range.reference_area(k["diameter"])
     a_half = max(min(ROLL_RATE_WITHIN * abs(omega), band), 1e-3) * length
     b_half = ROLL_CHANGE_WITHIN * abs(omega) * length / 2.0 + 2.0 * math.pi
-    slowing = k["rho"] * _range.reference_area(k["diameter"]) * shot["CX0"] / (2.0 * k["mass"])
+    slowing = k["rho"] * area * shot["CX0"] / (2.0 * k["mass"])
     a_mid, b_mid = omega * length, slowing * omega * length**2 / 2.0
 
     def best_of(a_grid, b_grid):
@@ -155,8 +160,7 @@ def _roll(shot, omega):
     total = np.mean(z * np.exp(-1j * (a * s + b * s**2)))
     rate = a / length
     change = 2.0 * b / (a * length) if abs(a) > 2.0 * math.pi else np.nan
-    clp = (change - slowing) * 2.0 * k["Ix"] / (k["rho"] * _range.reference_area(k["diameter"]) * k["diameter"] ** 2)
-    spacing = float(np.max(np.diff(x)))
+    clp = (change - slowing) * 2.0 * k["Ix"] / (k["rho"] * area * k["diameter"] ** 2)
     return {"coherence": float(np.abs(total)), "omega": rate, "p0": rate * u0,
             "phi0": float(np.angle(total)) / DEG, "Clp": clp, "aliased": band < ROLL_RATE_WITHIN * abs(omega),
             "spacing": spacing, "turns": abs(rate) * spacing / (2 * math.pi),

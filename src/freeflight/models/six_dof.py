@@ -49,8 +49,6 @@ several launch speeds then fits the coefficient's values at knots in Mach.
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 
 from .._model import Example, Model, scaled_coefficients
@@ -76,7 +74,7 @@ UNITS = {
 ROLES = {"CX0": "drag", "CX2": "yaw-drag", "CNa": "normal-force", "Cma": "pitching-moment",
          "Cmq": "pitch-damping", "CYpa": "magnus-force", "Cnpa": "magnus-moment", "Clp": "spin-damping"}
 
-DEG = math.pi / 180.0
+DEG = _range.DEG
 
 
 def _cross(a, b):
@@ -129,18 +127,18 @@ def make_vector_field(laws, roll=False):
         for i, name in enumerate(("hx", "hy", "hz")):
             out[name] = moment[i] / iy / u
         if roll:
-            out["phi"] = roll_rate(e, da, norm, spin) / u
+            out["phi"] = roll_rate(e, h, spin) / u
         return out
 
     return six_dof
 
 
-def roll_rate(e, da, norm, spin):
+def roll_rate(e, h, spin):
     """``d phi / dt = p + psi' sin(theta)``: the rate of the roll angle of the aerospace
     yaw-pitch-roll sequence (``p = phi' - psi' sin(theta)`` about the body axis), with
-    ``psi' = (e_X e_Y' - e_Y e_X') / (e_X^2 + e_Y^2)``, ``e' = (h x a) / |a|`` and
+    ``psi' = (e_X e_Y' - e_Y e_X') / (e_X^2 + e_Y^2)``, ``e' = h x e`` and
     ``sin(theta) = -e_Z``."""
-    de = tuple(c / norm for c in da)
+    de = _cross(h, e)
     psi_rate = (e[0] * de[1] - e[1] * de[0]) / (e[0] ** 2 + e[1] ** 2)
     return spin - psi_rate * e[2]
 
@@ -170,7 +168,7 @@ def initial_state(ic, coef, inputs):
 
 
 def observe(x, state, coef, inputs):
-    """Time, position and the axis's pitch and yaw (deg)."""
+    """Time, position, the axis's pitch and yaw (deg) and, with a roll state, the roll (deg)."""
     a = (state["ax"], state["ay"], state["az"])
     norm = jnp.sqrt(_dot(a, a))
     theta = jnp.arcsin(jnp.clip(-a[2] / norm, -1.0, 1.0))
