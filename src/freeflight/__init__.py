@@ -10,7 +10,11 @@ The path of the data: `read_flights` (data) -> `Model` (model) -> `simulate` ->
 `jacobian` (sensitivities) -> `fit` -> `diagnose` -> report / CLI.
 """
 
-from ._cpu import quiet_scheduler as _quiet_scheduler
+import time as _time
+
+_IMPORT_BEGAN = _time.perf_counter()  # `freeflight fit --timings` reports the import
+
+from ._cpu import quiet_scheduler as _quiet_scheduler  # noqa: E402
 
 _quiet_scheduler()  # before JAX starts its CPU backend: see freeflight._cpu
 
@@ -58,3 +62,4 @@ from . import extensions as extensions  # noqa: E402
 from ._diagnose.terms import Term as Term  # noqa: E402
 
 __version__ = "0.1.0"
+_IMPORT_SECONDS = _time.perf_counter() - _IMPORT_BEGAN

@@ -23,6 +23,8 @@ import jax
 #: Values of ``$FREEFLIGHT_CACHE`` that turn the cache off.
 OFF = ("off", "0", "no", "false")
 
+_FOLDER: list[pathlib.Path] = []  # the folder in use, once enabled
+
 
 def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable_checks: bool = False) -> pathlib.Path:
     """Keep compiled programs on disk so that a second process skips compilation.
@@ -54,6 +56,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     compilation_cache.reset_cache()  # a compile before this call would have fixed "no cache"
+    _FOLDER[:] = [folder]
     errors = _equinox_errors()
     if cacheable_checks and errors is not None:
         errors.EQX_ON_ERROR = "nan"
@@ -72,6 +75,11 @@ def enable_default() -> pathlib.Path | None:
         return None
 
 
+def folder() -> pathlib.Path | None:
+    """The cache folder in use, None while the cache is off."""
+    return _FOLDER[0] if _FOLDER else None
+
+
 def _equinox_errors():
     """equinox's module whose ``EQX_ON_ERROR`` its checks read at trace time; None
     where the user set ``EQX_ON_ERROR`` in the environment (theirs wins) or this
@@ -82,7 +90,8 @@ def _equinox_errors():
 
 
 @contextlib.contextmanager
-def _checks_as_nan():
+def checks_as_nan():
+    """While the block runs, equinox's checks trace as NaN (no host callback)."""
     errors = _equinox_errors()
     if errors is None:
         yield
@@ -102,7 +111,7 @@ def quiet_checks(function):
 
     @functools.wraps(function)
     def quietly(*args, **kwargs):
-        with _checks_as_nan():
+        with checks_as_nan():
             return function(*args, **kwargs)
 
     return quietly

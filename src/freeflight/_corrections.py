@@ -48,7 +48,7 @@ import optimistix as optx
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
 from ._evaluate import Evaluation, Frame, Member, Objective, local_values
-from ._cache import quiet_checks
+from ._compiled import Program
 
 #: Phases of a slot.
 RANK, SOLVE, IDLE = range(3)
@@ -141,6 +141,20 @@ class Outcome(eqx.Module):
     jacobian: jax.Array
     history_loss: jax.Array
     history_y: jax.Array
+
+
+def trimmed(outcome: Outcome, shape) -> Outcome:
+    """One member's `outcome` (no leading axis) of a problem padded to more
+    stations (`Problem.padded`), its residual and Jacobian rows cut back to the
+    stations of `shape` ``(F, S, C)``."""
+    f, s, c = shape
+    residuals = np.asarray(outcome.residuals).reshape(f, -1, c)
+    if residuals.shape[1] == s:
+        return outcome
+    jacobian = np.asarray(outcome.jacobian)
+    cut = jacobian.reshape(f, -1, c, jacobian.shape[-1])[:, :s]
+    return dataclasses.replace(outcome, residuals=residuals[:, :s].reshape(-1),
+                               jacobian=cut.reshape((f, s * c, -1) if jacobian.ndim == 3 else (f * s * c, -1)))
 
 
 def _jacobian_shape(corrections: Corrections, mask_shape, p: int) -> tuple:
@@ -381,22 +395,35 @@ def _run_window(corrections: Corrections, slots: Slot, window: Member, idents, n
 
 
 class _Program:
-    """The compiled program of one `Corrections` (one per shapes of its members), with
-    the idle slots a queue starts from and the shapes of an outcome row."""
+    """The compiled programs of one `Corrections` (one per shapes of its members,
+    kept across processes: `freeflight._exported`): the idle slots a queue starts
+    from, and one window of the queue. Slots travel between calls as the flat list
+    of their arrays."""
 
     def __init__(self, corrections: Corrections):
         self.corrections = corrections
-        self.window = quiet_checks(eqx.filter_jit(functools.partial(_run_window, corrections)))
-        self._idle = quiet_checks(eqx.filter_jit(functools.partial(_idle_slots, corrections)))
+        self._idle = Program("idle-slots", functools.partial(_idle_slots, corrections), corrections)
+        self._window = Program("window", self._run_flat, corrections)
         self._starts: dict = {}
 
-    def start(self, window: Member):
+    def _run_flat(self, slot_leaves, window, idents, n_window, drain):
+        structure = self._idle.output_structure(window)
+        slots = jax.tree.unflatten(structure, slot_leaves)
+        slots, outcome = _run_window(self.corrections, slots, window, idents, n_window, drain)
+        return jax.tree.leaves(slots), outcome
+
+    def start(self, window: Member, device=None):
         """``(idle slots, outcome row structure)`` for windows shaped like `window`
         (built once per shapes: the slots' contents are placeholders)."""
         key = tuple((np.shape(a), np.asarray(a).dtype.str) for a in jax.tree.leaves(window))
         if key not in self._starts:
             self._starts[key] = _record_structure(self.corrections, window)
-        return self._idle(window), self._starts[key]
+        return self._idle(window, device=device), self._starts[key]
+
+    def window(self, slots: list, window: Member, idents, n_window, drain, device=None):
+        """One call of the queue (`_run_window`): ``(slots, packed outcome rows)``."""
+        out = self._window(slots, window, idents, n_window, drain, device=device)
+        return out[:-1], out[-1]
 
 
 def _record_structure(corrections: Corrections, window: Member) -> Outcome:
@@ -476,8 +503,8 @@ def run(corrections: Corrections, ids: Sequence[int], build: Callable[[list], Me
                 if device is not None:
                     members, idents = jax.device_put((members, idents), device)
                 if slots is None:
-                    slots, like = program.start(members)
-                slots, packed = program.window(slots, members, idents, np.asarray(len(take)), np.asarray(drain))
+                    slots, like = program.start(members, device)
+                slots, packed = program.window(slots, members, idents, np.asarray(len(take)), np.asarray(drain), device)
                 packed = np.asarray(packed)
                 finished = np.flatnonzero(packed[:, 0] >= 0)  # the ident column
                 outcome = _unpack(packed[finished], like)

@@ -18,6 +18,7 @@ and ``"levenberg-marquardt"`` can be chosen directly.
 from __future__ import annotations
 
 import dataclasses
+import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 
@@ -27,6 +28,7 @@ import optimistix as optx
 from . import _corrections
 from . import _noise
 from . import _policy as policy
+from ._compiled import PHASES, spent, timing
 from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
 from ._result import FitResult, IterationRecord, make_result, residuals_in_units
@@ -103,21 +105,27 @@ def fit(
     """
     from . import models
 
-    problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
-                            integrator=integrator, noise=noise, interpolation=interpolation)
-    check_options(solver, max_iterations)
-    options = dict(solver=solver, max_iterations=max_iterations)
-    guessed = problem.start_candidates(guess)
-    data = problem.start_candidates(None) if guess and restart else guessed
-    if guessed.shape == data.shape and np.array_equal(guessed, data):
-        result = dataclasses.replace(solve(problem, data, **options), start="guess" if guess else "data")
-    else:
-        result = _better_start(problem, guessed, data, options)
-    if problem.noise.relax:
-        result = relax(result, options)
-    if check_integration:
-        result = _check_integration(result, options, adjust=integrator is None)
-    result = _check_scale(result)
+    began = time.perf_counter()
+    with timing() as times:
+        with spent("read"):
+            problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
+                                    integrator=integrator, noise=noise, interpolation=interpolation)
+        check_options(solver, max_iterations)
+        options = dict(solver=solver, max_iterations=max_iterations)
+        with spent("start"):
+            guessed = problem.start_candidates(guess)
+            data = problem.start_candidates(None) if guess and restart else guessed
+        if guessed.shape == data.shape and np.array_equal(guessed, data):
+            result = dataclasses.replace(solve(problem, data, **options), start="guess" if guess else "data")
+        else:
+            result = _better_start(problem, guessed, data, options)
+        if problem.noise.relax:
+            result = relax(result, options)
+        if check_integration:
+            result = _check_integration(result, options, adjust=integrator is None)
+        result = _check_scale(result)
+    times["other"] = max(time.perf_counter() - began - sum(times.values()), 0.0)
+    result = dataclasses.replace(result, timings={phase: times[phase] for phase in PHASES if phase in times})
     if on_iteration is not None:
         for record in result.log:
             on_iteration(record)
@@ -390,13 +398,15 @@ def solve(
     """
     check_options(solver, max_iterations)
     candidates = np.atleast_2d(np.asarray(start, dtype=float))
-    members = [problem.member(candidates)] + [problem.member(c) for c in candidates] * (len(candidates) > 1)
+    padded, shape = problem.padded(), np.shape(problem.data.mask)
+    members = [padded.member(candidates)] + [padded.member(c) for c in candidates] * (len(candidates) > 1)
     attempts = policy.attempts(solver)
     notes, best = [], None
     for attempt in attempts:
         name = attempt if isinstance(attempt, str) else type(attempt).__name__
-        program = corrections(problem, attempt, int(max_iterations))
+        program = corrections(padded, attempt, int(max_iterations))
         ranked = _corrections.run(program, [0], lambda ids: _corrections.stack([members[0]]))[0]
+        ranked = _corrections.trimmed(ranked, shape)
         if _corrections.STATUS[int(ranked.status)] == "start-failed":
             failed = problem.failed_flights(candidates[0])
             raise FitError(f"the starting values do not integrate for flight(s) {', '.join(failed) or '?'}; "
@@ -406,7 +416,8 @@ def solve(
             others = [i for i in range(1, len(members))
                       if not np.array_equal(members[i].candidates[0], ranked.start)]
             alone = _corrections.run(program, others, lambda ids: _corrections.stack([members[i] for i in ids]))
-            outcomes += [alone[i] for i in others if int(alone[i].status) != _corrections.START_FAILED]
+            outcomes += [_corrections.trimmed(alone[i], shape) for i in others
+                         if int(alone[i].status) != _corrections.START_FAILED]
         chosen = min(outcomes, key=lambda o: (int(o.status) != _corrections.CONVERGED,
                                              float(np.sum(np.asarray(o.residuals) ** 2))))
         if chosen is not ranked:

@@ -136,6 +136,18 @@ def check_limit(name: str, value: int, what: str) -> None:
 #: rest padded (never evaluated), so that one program serves every call.
 CANDIDATES = 4
 
+
+def station_bucket(n: int) -> int:
+    """The stations a single fit's compiled solve holds for flights of up to `n`
+    stations: the next of 8, 12, 16, 24, 32, 48, ... (powers of two and 1.5 times
+    them), so that files of similar length share one program (kept across processes:
+    `freeflight._compiled`) at most a third more stations' work (the padded ones
+    repeat the last station and weigh nothing)."""
+    bucket = 8
+    while bucket < n:
+        bucket = bucket * 3 // 2 if bucket & (bucket - 1) == 0 else bucket * 4 // 3
+    return bucket
+
 #: Singular values of the column-normalised Jacobian below this fraction of the
 #: largest mark a combination of unknowns the data cannot determine.
 RANK_TOLERANCE = 1e-9

@@ -50,7 +50,7 @@ from ._model import Model
 from ._noise import Noise
 from ._noise import resolve as resolve_noise
 from ._parameters import Layout, mapping_argument, parameter_value, split_name
-from ._simulate import FlightArrays, Integrator, stack_flights
+from ._simulate import FlightArrays, Integrator, pad_stations, stack_flights
 from ._start import default_start
 
 #: Values a fit reads (stations, measured channels, known constants and profiles)
@@ -281,6 +281,15 @@ class Problem:
     def evaluation(self) -> Evaluation:
         """How the corrections evaluate this problem (model and integration)."""
         return Evaluation(self.model, self.integrator.program)
+
+    def padded(self) -> "Problem":
+        """This problem with its stations padded to `policy.station_bucket` (the
+        added ones unmeasured), the form a single fit's compiled solve takes, so
+        that files of similar length share one program (`freeflight._compiled`);
+        `freeflight._corrections.trimmed` cuts its outcomes back."""
+        stations = np.shape(self.data.mask)[1]
+        bucket = policy.station_bucket(stations)
+        return self if bucket == stations else dataclasses.replace(self, data=pad_stations(self.data, bucket))
 
     def member(self, candidates) -> Member:
         """This problem as a member of the corrections, from `candidates` ``(K, p)``

@@ -113,7 +113,10 @@ class FitResult:
     (``{free name: value}`` the corrections started from), `residual_model`
     (``{channel: (AR order, lag-1 correlation)}`` of the residuals along the
     stations) and `residual_correlation` (``{channel: autocorrelation at lags 0..L}``
-    of that model; ``[1.0]`` for white residuals), which the diagnosis whitens by.
+    of that model; ``[1.0]`` for white residuals), which the diagnosis whitens by;
+    `timings` (``{phase: seconds}`` of the `fit` call: reading the data, the
+    starting values, loading stored programs or tracing and compiling new ones,
+    solving, the rest; `freeflight._compiled`).
     """
 
     problem: object
@@ -146,6 +149,8 @@ class FitResult:
     notes: tuple[str, ...] = ()  # what the fitting did and said (a start set aside, a tightened integration), among `warnings`
     refits: tuple[tuple[int, str], ...] = ()  # (entry of `log`, why) where a refit from the solution began:
     # "noise" (the per-channel sigmas re-estimated) or "integration" (tighter tolerances)
+    timings: Mapping[str, float] = dataclasses.field(default_factory=dict)  # seconds by phase of the call
+    # that made it (`freeflight._compiled.PHASES`: read, start, load, trace, compile, store, solve, other)
 
     # -- derived -----------------------------------------------------------------------
 

@@ -140,6 +140,24 @@ def stack_flights(model: Model, flights: Sequence, interpolation: Mapping[str, s
                         np.tile((integrator or Integrator()).tolerance, (len(flights), 1)))
 
 
+def pad_stations(data: FlightArrays, n: int) -> FlightArrays:
+    """`data` with `n` stations per flight (at least its own): the added ones
+    repeat each flight's last station, unmeasured (mask 0, weight 1), as
+    `stack_flights` pads a shorter flight."""
+    extra = n - np.shape(data.x)[1]
+    if extra <= 0:
+        return data
+
+    def more(a, value):
+        a = np.asarray(a)
+        return np.concatenate([a, np.full((a.shape[0], extra) + a.shape[2:], value, dtype=a.dtype)], axis=1)
+
+    x = np.asarray(data.x)
+    return dataclasses.replace(data, x=np.concatenate([x, np.repeat(x[:, -1:], extra, axis=1)], axis=1),
+                               measured=more(data.measured, 0.0), mask=more(data.mask, 0.0),
+                               weight=more(data.weight, 1.0))
+
+
 def _breaks(model, profile_data, interpolation) -> np.ndarray:
     """``(F, B)``: every flight's knots of the profiles that are not smooth (linear,
     held: `freeflight._interpolate`), sorted, padded by repeating the last; B = 0

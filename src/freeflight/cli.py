@@ -32,6 +32,7 @@ runs its code: load only files you trust.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import math
 import os
@@ -142,7 +143,9 @@ def load_model(spec: str):
 def _import_file(path: pathlib.Path):
     if not path.is_file():
         raise ModelError(f"model file {path}: no such file")
-    module_name = f"freeflight_user_model_{abs(hash(str(path.resolve()))):x}"
+    # The same name in every process: the model's compiled programs are kept under it
+    # (freeflight._compiled), so not Python's salted hash().
+    module_name = f"freeflight_user_model_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]}"
     spec = importlib.util.spec_from_file_location(module_name, path)
     if spec is None or spec.loader is None:
         raise ModelError(f"model file {path}: cannot be imported")
@@ -430,7 +433,9 @@ def command_fit(args) -> int:
 
     check_options(args.solver, args.max_iterations)
     args.reference_quantities = _reference(args)
+    began = time.perf_counter()
     flights, model = _load_inputs(args)
+    read = time.perf_counter() - began
     options = _fit_options(args)
     _validate(model, flights, options)
     _announce(args, f"fitting {model.name} to {len(flights)} flight(s) from {args.data}")
@@ -441,9 +446,24 @@ def command_fit(args) -> int:
     if args.intervals == "profile" and result.converged:
         _announce(args, "profiles of the shared coefficients")
         intervals = result.intervals()
+    began = time.perf_counter()
     _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result),
                    intervals)
+    if args.timings:
+        _print_timings(result.timings, read, time.perf_counter() - began)
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+
+
+def _print_timings(timings, read: float, outputs: float) -> None:
+    """``--timings``: where the command's time went, on stderr (seconds; ``read``:
+    the file read and checked by the command and by the fit)."""
+    import freeflight
+
+    spent = {"import": freeflight._IMPORT_SECONDS, **timings, "outputs": outputs}
+    spent["read"] = read + timings.get("read", 0.0)
+    total = time.perf_counter() - freeflight._IMPORT_BEGAN
+    parts = ", ".join(f"{phase} {seconds:.3g}" for phase, seconds in spent.items())
+    print(f"{PROG}: timings (s): {parts}; total {total:.3g} from the start of the import", file=sys.stderr)
 
 
 def _diagnose(args, model, flights, options):
@@ -675,6 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="differential corrections: auto (Levenberg-Marquardt, then damped Gauss-Newton if "
                      "that fails; default), levenberg-marquardt, damped-gauss-newton or gauss-newton "
                      "(the paper's, undamped)")
+    fit.add_argument("--timings", action="store_true",
+                     help="print where the time went (import, reading, starting values, loading or tracing and "
+                     "compiling the solve, solving, outputs) on stderr")
     fit.set_defaults(run=command_fit)
 
     diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it")

@@ -1,0 +1,145 @@
+"""B10: one-off use, a fresh `freeflight fit` process against a fresh SciPy process.
+
+Each call is a new process, timed from outside (wall clock, as a user in a shell
+sees it), on the bundled four Gemini-like flights (12 unknowns, 24 stations each):
+
+- ``freeflight fit gemini.csv --model pitch-cubic`` with the cache warm (a folder
+  that one earlier call filled);
+- the same for one flight (run582 alone, 4 + 2 unknowns);
+- a new file of the same model whose flights have 22 stations (the last two of
+  each dropped: the same station bucket), its first call on a cache that only
+  ``gemini.csv`` warmed;
+- the first call ever (an empty cache folder);
+- SciPy: a fresh Python process that reads the CSV and fits it with
+  ``least_squares(method="lm")`` around ``solve_ivp`` (`peers.scipy_fit`), from
+  freeflight's solution with every unknown 10% off (a near start).
+
+Rounds alternate the calls, so load affects them alike; medians are reported.
+``--baseline DIR`` also runs the warm and first calls with the freeflight source of
+DIR (a checkout of an earlier commit, ``DIR/src``), in the same rounds.
+
+Usage: ``python benchmarks/b10_one_off.py [--rounds 5] [--baseline DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import _common as C
+
+SCIPY = """
+import csv, json, sys
+sys.path.insert(0, {bench!r})
+import numpy as np
+import peers
+
+class Flight:
+    def __init__(self, name, x, alpha):
+        self.name, self.x, self.columns = name, np.array(x), {{"alpha": np.array(alpha)}}
+
+rows = {{}}
+with open({csv!r}) as f:
+    for row in csv.DictReader(f):
+        rows.setdefault(row["flight"], []).append((float(row["x"]), float(row["alpha"])))
+flights = [Flight(n, [r[0] for r in v], [r[1] for r in v]) for n, v in rows.items()]
+out = peers.scipy_fit(flights, json.loads({start!r}))
+print(json.dumps(out))
+"""
+
+
+def write_csv(path, rows):
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["flight", "x", "alpha"])
+        writer.writerows(rows)
+
+
+def wall(command, env) -> tuple[float, str]:
+    begin = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+    elapsed = time.perf_counter() - begin
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(command[:3])}: {done.stderr[-1500:]}")
+    return elapsed, done.stdout
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--baseline", help="a checkout of an earlier freeflight; its src/ is timed alike")
+    args = parser.parse_args(argv)
+
+    import freeflight as ff
+    from freeflight.data import bundled
+
+    with tempfile.TemporaryDirectory() as folder:
+        gemini = os.path.join(folder, "gemini.csv")
+        shutil.copy(bundled("gemini.csv"), gemini)
+        with open(gemini) as f:
+            rows = list(csv.reader(f))[1:]
+        one = os.path.join(folder, "run582.csv")
+        write_csv(one, [r for r in rows if r[0] == "run582"])
+        shorter = os.path.join(folder, "gemini22.csv")
+        by_flight: dict = {}
+        for r in rows:
+            by_flight.setdefault(r[0], []).append(r)
+        write_csv(shorter, [r for flight in by_flight.values() for r in flight[:-2]])
+
+        solution = ff.fit("pitch-cubic", gemini)
+        start = json.dumps(C.offset({n: solution.parameters[n].value for n in solution.free}, 0.1))
+        scipy_code = SCIPY.format(bench=str(C.HERE), csv=gemini, start=start)
+
+        env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+        trees = {"freeflight": None}
+        if args.baseline:
+            trees["baseline"] = os.path.join(os.path.abspath(args.baseline), "src")
+
+        def freeflight(tree, path, cache):
+            code = "import sys; from freeflight.cli import entry; sys.exit(entry())"
+            extra = {"PYTHONPATH": trees[tree]} if trees[tree] else {}
+            return wall([sys.executable, "-c", code, "fit", path, "--model", "pitch-cubic", "--quiet"],
+                        {**env, **extra, "FREEFLIGHT_CACHE": cache})
+
+        warmed = {}
+        for tree in trees:
+            warmed[tree] = os.path.join(folder, f"warm-{tree}")
+            freeflight(tree, gemini, warmed[tree])
+            freeflight(tree, one, warmed[tree])
+        times: dict[str, list[float]] = {}
+
+        def note(label, seconds):
+            times.setdefault(label, []).append(seconds)
+
+        for round_ in range(args.rounds):
+            note("scipy: fresh process, 4 flights", wall([sys.executable, "-c", scipy_code], env)[0])
+            for tree in trees:
+                note(f"{tree}: warm, 4 flights", freeflight(tree, gemini, warmed[tree])[0])
+                note(f"{tree}: warm, 1 flight", freeflight(tree, one, warmed[tree])[0])
+                copy = os.path.join(folder, f"copy-{tree}-{round_}")
+                shutil.copytree(warmed[tree], copy)
+                note(f"{tree}: new file, 22 stations, first call", freeflight(tree, shorter, copy)[0])
+                shutil.rmtree(copy)
+                empty = os.path.join(folder, f"empty-{tree}-{round_}")
+                note(f"{tree}: first call ever, 4 flights", freeflight(tree, gemini, empty)[0])
+                shutil.rmtree(empty)
+
+    scipy = statistics.median(times["scipy: fresh process, 4 flights"])
+    table = [{"call": label, "median_s": statistics.median(v), "min_s": min(v), "max_s": max(v),
+              "scipy_over_this": scipy / statistics.median(v), "rounds": v} for label, v in times.items()]
+    print(C.table(table, ["call", "median_s", "min_s", "max_s", "scipy_over_this"],
+                  f"B10: fresh processes, wall clock, median of {args.rounds} alternating rounds"))
+    path = C.write("b10_one_off", {"rows": table, "rounds": args.rounds, "baseline": args.baseline})
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()

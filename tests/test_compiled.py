@@ -1,0 +1,292 @@
+"""Compiled programs kept across processes (`freeflight._compiled`, issue 21): a fresh
+process that fits a file whose shape it has seen loads the solve instead of tracing
+it; files of a similar length share one program (station buckets); a damaged file,
+or one JAX's own cache would have supplied without its code, is compiled again; the
+program's identity is the same text in every process and refuses what has none."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import freeflight as ff
+from freeflight import _compiled, _policy
+from freeflight.data import bundled
+
+# -- identity ---------------------------------------------------------------------------------
+
+
+def _gemini_key() -> str:
+    from freeflight._fit import corrections
+
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), ff.read_flights(bundled("gemini.csv"))).padded()
+    program = corrections(problem, "levenberg-marquardt", 100)
+    member = problem.member(problem.start_candidates())
+    leaves = [jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype) for a in jax.tree.leaves(member)]
+    return _compiled.key_of("window", program, leaves)
+
+
+KEY_SCRIPT = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {tests!r})
+    from test_compiled import _gemini_key
+    print(_gemini_key())
+""")
+
+
+def test_the_identity_of_a_solve_is_the_same_in_another_process():
+    here = _gemini_key()
+    assert here is not None
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run([sys.executable, "-c", KEY_SCRIPT.format(tests=os.path.dirname(__file__))],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == here
+
+
+def _closing_over(value):
+    def f(x):
+        return x * value
+
+    return f
+
+
+class _NoFields:
+    pass
+
+
+def test_the_identity_writes_what_matters_and_refuses_what_has_no_text():
+    assert _compiled.identity(_closing_over(2.0)) == _compiled.identity(_closing_over(2.0))
+    assert _compiled.identity(_closing_over(2.0)) != _compiled.identity(_closing_over(3.0))
+    assert _compiled.identity({"b": 1, "a": np.arange(3.0)}) == _compiled.identity({"a": np.arange(3.0), "b": 1})
+    assert _compiled.identity(np.arange(3.0)) != _compiled.identity(np.arange(3.0) + 1e-12)
+    with pytest.raises(_compiled.Unstable):
+        _compiled.identity(_NoFields())
+    assert _compiled.key_of("p", (_NoFields(),), []) is None  # traced in this process only
+
+
+def test_a_model_file_counts_by_its_contents(tmp_path):
+    path = tmp_path / "mine.py"
+    path.write_text("def field(x):\n    return x\n")
+    first = _compiled.identity(_import(path, "mine_a").field)
+    path.write_text("def field(x):\n    return 2 * x\n")
+    assert _compiled.identity(_import(path, "mine_b").field) != first.replace("mine_a", "mine_b")
+
+
+MODEL_FILE = textwrap.dedent("""
+    import freeflight as ff
+    from freeflight.cli import load_model
+    from freeflight._compiled import identity
+    print(identity(load_model({spec!r})))
+""")
+
+
+def test_a_model_file_has_the_same_identity_in_every_process(tmp_path):
+    source = tmp_path / "mine.py"
+    source.write_text(textwrap.dedent("""
+        import dataclasses
+        import freeflight as ff
+
+        BASE = ff.models.get("pitch-cubic")
+
+        def field(x, state, coef, inputs):
+            return BASE.vector_field(x, state, coef, inputs)
+
+        Mine = dataclasses.replace(BASE, name="mine", vector_field=field)
+    """))
+    code = MODEL_FILE.format(spec=f"{source}:Mine")
+    seen = set()
+    for seed in ("1", "2"):  # Python's string hashes differ between the two
+        env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONHASHSEED": seed}
+        done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        seen.add(done.stdout.strip().splitlines()[-1])
+    assert len(seen) == 1 and "freeflight_user_model_" in seen.pop()
+
+
+def _import(path, name):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    _compiled._file_digest.cache_clear()
+    return module
+
+
+# -- programs ---------------------------------------------------------------------------------
+
+
+def _solve(a, b):
+    """A small program with a LAPACK call in a loop (what the fits' programs hold)."""
+    def body(carry):
+        x, i = carry
+        q, r = jnp.linalg.qr(x)
+        return q @ r + 1e-3 * jnp.linalg.solve(x.T @ x + jnp.eye(3), b)[:, None], i + 1
+
+    return jax.lax.while_loop(lambda carry: carry[1] < 5, body, (a, 0))[0]
+
+
+ARGS = (np.eye(3) + 0.1, np.ones(3))
+
+
+@pytest.fixture
+def folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(_compiled, "cache_folder", lambda: tmp_path)
+    return tmp_path
+
+
+def _program(folder):
+    """The small program under an identity of this test's own (JAX's cache of the
+    test run never holds it)."""
+    return _compiled.Program("solve", _solve, str(folder))
+
+
+def _run(program):
+    with _compiled.timing() as times:
+        out = program(*ARGS)
+    return np.asarray(out[0]), times
+
+
+def test_a_program_is_stored_and_loaded(folder):
+    first, times = _run(_program(folder))
+    assert "trace" in times and "store" in times
+    assert len(list((folder / "programs").iterdir())) == 1
+    again, times = _run(_program(folder))  # a new process's program
+    assert "load" in times and "trace" not in times
+    np.testing.assert_array_equal(again, first)
+
+
+def test_a_damaged_file_is_compiled_again_and_replaced(folder):
+    first, _ = _run(_program(folder))
+    (path,) = (folder / "programs").iterdir()
+    path.write_bytes(b"not an executable")
+    again, times = _run(_program(folder))
+    assert "trace" in times and "store" in times
+    np.testing.assert_array_equal(again, first)
+    assert path.read_bytes() != b"not an executable"
+
+
+def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):
+    monkeypatch.setattr(_compiled, "cache_folder", lambda: None)
+    _, times = _run(_program(tmp_path))
+    assert "store" not in times and not list(tmp_path.iterdir())
+
+
+PROCESS = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    sys.path.insert(0, {tests!r})
+    import freeflight, jax
+    from freeflight import _compiled
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # JAX's cache keeps it too
+    from test_compiled import ARGS, _solve
+    with _compiled.timing() as times:
+        out = _compiled.Program("solve", _solve, {folder!r})(*ARGS)
+    print(json.dumps({{"phases": sorted(times), "value": np.asarray(out[0]).tolist()}}))
+""")
+
+
+def _process(folder) -> dict:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "FREEFLIGHT_CACHE": str(folder)}
+    code = PROCESS.format(tests=os.path.dirname(__file__), folder=str(folder))
+    done = subprocess.run([sys.executable, "-c", code], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"exit {done.returncode}: {done.stderr[-2000:]}"  # -11: a crashed load
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_fresh_processes_load_a_program_with_lapack_calls(tmp_path):
+    """A fresh process has not registered LAPACK's handlers (no lowering ran): the
+    load does, else the call crashes. Where JAX's own cache holds the program but the
+    file is gone, an executable from that cache (which serialises without its code)
+    is never stored: the program is compiled once more and that one stored."""
+    first = _process(tmp_path)
+    assert "trace" in first["phases"] and "store" in first["phases"]
+    second = _process(tmp_path)
+    assert "load" in second["phases"] and "trace" not in second["phases"]
+    assert second["value"] == first["value"]
+    for path in (tmp_path / "programs").iterdir():
+        path.unlink()
+    rebuilt = _process(tmp_path)  # JAX's cache has it; compiled afresh under a second name
+    assert "store" in rebuilt["phases"] and any("_again" in p.name for p in tmp_path.iterdir())
+    loaded = _process(tmp_path)
+    assert "load" in loaded["phases"] and loaded["value"] == first["value"]
+
+
+# -- the fit ----------------------------------------------------------------------------------
+
+
+def _shorter(path, drop: int):
+    """The bundled Gemini flights without each flight's last `drop` stations."""
+    with open(bundled("gemini.csv")) as f:
+        rows = list(csv.reader(f))
+    by_flight: dict = {}
+    for row in rows[1:]:
+        by_flight.setdefault(row[0], []).append(row)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(rows[0])
+        writer.writerows(r for flight in by_flight.values() for r in flight[: len(flight) - drop])
+    return path
+
+
+def test_padding_to_a_station_bucket_changes_no_fit(tmp_path, monkeypatch):
+    data = _shorter(tmp_path / "gemini22.csv", 2)  # 22 stations, solved as 24
+    assert _policy.station_bucket(22) == 24
+    padded = ff.fit("pitch-cubic", data)
+    monkeypatch.setattr(_policy, "station_bucket", lambda n: n)
+    plain = ff.fit("pitch-cubic", data)
+    assert padded.iterations == plain.iterations and padded.converged
+    for name in plain.free:
+        p, q = padded.parameters[name], plain.parameters[name]
+        assert abs(p.value - q.value) <= 1e-9 * q.stderr
+        assert p.stderr == pytest.approx(q.stderr, rel=1e-9)
+    assert padded.sd == pytest.approx(plain.sd, rel=1e-12)
+    assert all(np.shape(padded.residuals[f]["alpha"]) == (22,) for f in padded.flights.names)
+
+
+FIT = textwrap.dedent("""
+    import json, sys
+    import freeflight as ff
+    from freeflight.cli import main
+    code = main(["fit", {path!r}, "--model", "pitch-cubic", "--quiet", "--timings", "--json", {out!r}, "--force"])
+    print(json.dumps({{"code": code, "modules": sorted(m for m in ("pandas", "matplotlib") if m in sys.modules)}}))
+""")
+
+
+def _fit_process(folder, path, out) -> tuple[dict, str, dict]:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "FREEFLIGHT_CACHE": str(folder)}
+    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out))], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    timings = next(line for line in done.stderr.splitlines() if "timings (s):" in line)
+    return json.loads(done.stdout.strip().splitlines()[-1]), timings, json.loads(out.read_text())
+
+
+def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(tmp_path):
+    """The issue's case: `freeflight fit` in fresh processes. The second call loads
+    the solve the first stored (no trace, no compile), and so does the first call on
+    a file whose flights have 22 stations (one bucket with 24); the command imports
+    neither pandas nor matplotlib; ``--timings`` says where the time went."""
+    gemini = bundled("gemini.csv")
+    first, timings, result = _fit_process(tmp_path / "cache", gemini, tmp_path / "1.json")
+    assert first == {"code": 0, "modules": []}
+    assert " trace " in timings and " compile " in timings and "import" in timings and "total" in timings
+    second, timings, again = _fit_process(tmp_path / "cache", gemini, tmp_path / "2.json")
+    assert second == {"code": 0, "modules": []}
+    assert " load " in timings and " trace " not in timings and " compile " not in timings
+    assert again["parameters"] == result["parameters"]
+    shorter = _shorter(tmp_path / "gemini22.csv", 2)
+    third, timings, other = _fit_process(tmp_path / "cache", shorter, tmp_path / "3.json")
+    assert third["code"] == 0 and " trace " not in timings
+    assert other["parameters"] != result["parameters"] and other["status"] == "converged"
