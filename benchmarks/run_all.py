@@ -1,4 +1,4 @@
-"""Run every benchmark table (B1-B9) and write benchmarks/results/*.json.
+"""Run every benchmark table (B1-B10) and write benchmarks/results/*.json.
 
 Usage: ``python benchmarks/run_all.py [--quick] [--only b1 b3 ...]``
 
@@ -26,9 +26,10 @@ SCRIPTS = {
     "b7": "b7_diagnosis_round.py",
     "b8": "b8_joint_fits.py",
     "b9": "b9_range.py",
+    "b10": "b10_one_off.py",
 }
 QUICK = {"b1": ["--quick"], "b2": ["--quick"], "b3": ["--quick"], "b4": ["--quick"], "b5": [], "b6": [], "b7": [],
-         "b8": [], "b9": ["--quick"]}
+         "b8": [], "b9": ["--quick"], "b10": ["--rounds", "3"]}
 
 
 def main(argv=None):

@@ -34,9 +34,8 @@ def test_import_turns_the_cache_on_and_leaves_equinox_alone(tmp_path):
     out = run(tmp_path / "cache")
     assert out["on"] and out["converged"]
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "cache").iterdir())
-    assert any(name.startswith("jit_window_") for name in stored)  # the solve itself, checks and all
-    assert "jit_solve_flight" in stored
-    assert len(list((tmp_path / "cache" / "programs").iterdir())) == 2  # its executables (freeflight._compiled)
+    assert "jit_window" in stored and "jit_solve_flight" in stored  # the solve itself, checks and all
+    assert len(list((tmp_path / "cache" / "programs" / "default").glob("*.bin"))) == 2  # (freeflight._compiled)
     assert out["equinox"] == "raise"  # a user's own equinox programs keep equinox's default
 
 

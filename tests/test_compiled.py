@@ -7,8 +7,11 @@ program's identity is the same text in every process and refuses what has none."
 from __future__ import annotations
 
 import csv
+import functools
+import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -126,12 +129,14 @@ def _import(path, name):
 # -- programs ---------------------------------------------------------------------------------
 
 
-def _solve(a, b):
-    """A small program with a LAPACK call in a loop (what the fits' programs hold)."""
+def _solve(a, b, tag=0.0):
+    """A small program with a LAPACK call in a loop (what the fits' programs hold);
+    `tag` makes its text one of its own."""
     def body(carry):
         x, i = carry
         q, r = jnp.linalg.qr(x)
-        return q @ r + 1e-3 * jnp.linalg.solve(x.T @ x + jnp.eye(3), b)[:, None], i + 1
+        unique = (x[0, 0] * 0.0 + tag) * 0.0  # traced: the tag stays in the program's text
+        return q @ r + 1e-3 * jnp.linalg.solve(x.T @ x + jnp.eye(3), b + unique)[:, None], i + 1
 
     return jax.lax.while_loop(lambda carry: carry[1] < 5, body, (a, 0))[0]
 
@@ -146,9 +151,14 @@ def folder(tmp_path, monkeypatch):
 
 
 def _program(folder):
-    """The small program under an identity of this test's own (JAX's cache of the
-    test run never holds it)."""
-    return _compiled.Program("solve", _solve, str(folder))
+    """The small program, of an identity and a text of this test's own (JAX's cache
+    of the test run never holds it)."""
+    tag = float(int(hashlib.sha256(str(folder).encode()).hexdigest()[:8], 16))
+    return _compiled.Program("solve", functools.partial(_solve, tag=tag), str(folder))
+
+
+def _stored(folder):
+    return sorted((folder / "programs" / "default").glob("*.bin"))
 
 
 def _run(program):
@@ -160,7 +170,7 @@ def _run(program):
 def test_a_program_is_stored_and_loaded(folder):
     first, times = _run(_program(folder))
     assert "trace" in times and "store" in times
-    assert len(list((folder / "programs").iterdir())) == 1
+    assert len(_stored(folder)) == 1
     again, times = _run(_program(folder))  # a new process's program
     assert "load" in times and "trace" not in times
     np.testing.assert_array_equal(again, first)
@@ -168,12 +178,14 @@ def test_a_program_is_stored_and_loaded(folder):
 
 def test_a_damaged_file_is_compiled_again_and_replaced(folder):
     first, _ = _run(_program(folder))
-    (path,) = (folder / "programs").iterdir()
+    (path,) = _stored(folder)
     path.write_bytes(b"not an executable")
     again, times = _run(_program(folder))
     assert "trace" in times and "store" in times
     np.testing.assert_array_equal(again, first)
-    assert path.read_bytes() != b"not an executable"
+    third, times = _run(_program(folder))  # and stored again: the next process loads it
+    assert "load" in times and "trace" not in times
+    np.testing.assert_array_equal(third, first)
 
 
 def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):
@@ -191,7 +203,7 @@ PROCESS = textwrap.dedent("""
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # JAX's cache keeps it too
     from test_compiled import ARGS, _solve
     with _compiled.timing() as times:
-        out = _compiled.Program("solve", _solve, {folder!r})(*ARGS)
+        out = _compiled.Program("solve", _solve, {folder!r})(*ARGS)  # JAX's cache: this folder's own
     print(json.dumps({{"phases": sorted(times), "value": np.asarray(out[0]).tolist()}}))
 """)
 
@@ -215,8 +227,7 @@ def test_fresh_processes_load_a_program_with_lapack_calls(tmp_path):
     second = _process(tmp_path)
     assert "load" in second["phases"] and "trace" not in second["phases"]
     assert second["value"] == first["value"]
-    for path in (tmp_path / "programs").iterdir():
-        path.unlink()
+    shutil.rmtree(tmp_path / "programs")
     rebuilt = _process(tmp_path)  # JAX's cache has it; compiled afresh under a second name
     assert "store" in rebuilt["phases"] and any("_again" in p.name for p in tmp_path.iterdir())
     loaded = _process(tmp_path)

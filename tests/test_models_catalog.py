@@ -16,6 +16,7 @@ import pytest
 from scipy import stats
 
 import freeflight as ff
+from freeflight._model import check_functions
 
 SEEDS = (0, 1)
 
@@ -25,6 +26,13 @@ def example_flights(model, seed):
     return ff.synthesize(model, example.values, stations=example.stations, length=example.length,
                          first=example.first, constants=dict(example.constants), profiles=dict(example.profiles),
                          noise=example.noise, seed=seed)
+
+
+@pytest.mark.parametrize("name", ff.models.names())
+def test_every_catalog_model_traces(name):
+    """The check a user's model gets when built (the catalog's are not traced at
+    import: `freeflight._model._CATALOG_IMPORT`)."""
+    check_functions(ff.models.get(name))
 
 
 @pytest.mark.parametrize("name", ff.models.names())

@@ -285,37 +285,60 @@ class Program:
         return flat
 
     def _prepare(self, leaves, treedef, device):
+        """The compiled program for these leaves: the one stored under its identity
+        (no trace); else traced and lowered, then the one stored under its text (the
+        same program of another identity: a model under another name), else compiled
+        and stored under both."""
         avals = [jax.ShapeDtypeStruct(np.shape(a), a.dtype) for a in leaves]
-        path = _path(key_of(self.name, self.static, avals), device)
-        compiled = _load(path, device)
-        if compiled is None:
-            if device is not None:
-                placed = jax.sharding.SingleDeviceSharding(device)
-                avals = [jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=placed) for a in avals]
-            # Named after its identity, JAX's cache holds it under that identity only; where
-            # that cache has it but the folder lost the file, it is compiled once more under
-            # a second name, so that a fresh executable is stored again.
-            for again in ("", "_again")[: 2 if path is not None else 1]:
-                flat = self._flat(treedef)
-                if path is not None:
-                    flat.__name__ = flat.__qualname__ = f"{self.name.replace('-', '_')}_{path.stem[:16]}{again}"
-                with spent("trace"), checks_as_nan():
-                    lowered = jax.jit(flat).lower(*avals)
-                with spent("compile"):
-                    compiled, from_cache = _compile(lowered)
-                if path is not None and not from_cache:
-                    with spent("store"):
-                        _store(path, compiled, _custom_calls(lowered))
-                    break
-        return compiled
+        key = key_of(self.name, self.static, avals)
+        folder = _folder(device) if key is not None else None
+        compiled = _load(folder, _read_pointer(folder, key), device)
+        if compiled is not None:
+            return compiled
+        if device is not None:
+            placed = jax.sharding.SingleDeviceSharding(device)
+            avals = [jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=placed) for a in avals]
+        # Where JAX's cache has the program but the folder lost its file, it is compiled
+        # once more under a second name: an executable from JAX's cache cannot be stored.
+        for again in ("", "_again")[: 2 if folder is not None else 1]:
+            flat = self._flat(treedef)
+            flat.__name__ = flat.__qualname__ = f"{self.name.replace('-', '_')}{again}"
+            with spent("trace"), checks_as_nan():
+                lowered = jax.jit(flat).lower(*avals)
+            if folder is None:
+                break
+            with spent("trace"):
+                text = lowered.as_text()
+                program = hashlib.sha256(f"{environment()}\n{text}".encode()).hexdigest()
+            compiled = _load(folder, program, device)
+            if compiled is not None:
+                _write(folder / f"{key}.key", program.encode())
+                return compiled
+            with spent("compile"):
+                compiled, from_cache = _compile(lowered)
+            if not from_cache:
+                with spent("store"):
+                    if _store(folder / f"{program}.bin", compiled, text):
+                        _write(folder / f"{key}.key", program.encode())
+                return compiled
+        with spent("compile"):
+            return lowered.compile()
 
 
-def _path(key: str | None, device) -> pathlib.Path | None:
+def _folder(device) -> pathlib.Path | None:
+    """Where programs for `device` (default: JAX's) are kept; None: the cache is off."""
     root = cache_folder()
-    if root is None or key is None:
+    if root is None:
         return None
-    where = "" if device is None else f"-{device.platform}{device.id}"
-    return root / "programs" / f"{key}{where}.bin"
+    return root / "programs" / ("default" if device is None else f"{device.platform}{device.id}")
+
+
+def _read_pointer(folder, key) -> str | None:
+    """The program stored for identity `key` (its text's digest), or None."""
+    try:
+        return (folder / f"{key}.key").read_text().strip() if folder is not None else None
+    except OSError:
+        return None
 
 
 #: Custom calls a loaded executable may make: LAPACK's, whose handlers JAX
@@ -345,10 +368,6 @@ def _compile(lowered):
     return compiled, getattr(_HITS, "count", 0) > before
 
 
-def _custom_calls(lowered) -> set[str]:
-    return set(re.findall(r'custom_call @?"?([\w.]+)', lowered.as_text()))
-
-
 def _handlers_ready() -> bool:
     """Register the CPU's LAPACK handlers, as JAX does before it calls a loaded
     `jax.export` program (``jax._src.export._export._ensure_backends_initialized``);
@@ -362,10 +381,14 @@ def _handlers_ready() -> bool:
     return True
 
 
-def _load(path: pathlib.Path | None, device):
-    """The executable stored at `path`, loaded onto `device` (default: JAX's), or
-    None (none stored, or one that does not load: compiled again)."""
-    if path is None or not path.is_file():
+def _load(folder, program: str | None, device):
+    """The executable stored as `program` in `folder`, loaded onto `device`
+    (default: JAX's), or None (none stored, or one that does not load: compiled
+    again and replaced)."""
+    if folder is None or program is None:
+        return None
+    path = folder / f"{program}.bin"
+    if not path.is_file():
         return None
     with spent("load"):
         try:
@@ -374,22 +397,31 @@ def _load(path: pathlib.Path | None, device):
                 return None
             return serialize_executable.deserialize_and_load(
                 payload, in_tree, out_tree, execution_devices=None if device is None else [device])
-        except Exception:  # noqa: BLE001  (a damaged or foreign file: compiled again and replaced)
+        except Exception:  # noqa: BLE001  (a damaged or foreign file)
             return None
 
 
-def _store(path: pathlib.Path, compiled, calls: set[str]) -> None:
-    """Write `compiled` to `path` (atomically: a concurrent reader sees all or
-    nothing). An executable that makes custom calls other than `LOADABLE_CALLS`, one
-    that cannot be serialised, or a folder that cannot be written keeps it in this
-    process only."""
+def _store(path: pathlib.Path, compiled, text: str) -> bool:
+    """Write `compiled` (lowered as `text`) to `path`; whether it was. An executable
+    that makes custom calls other than `LOADABLE_CALLS`, one that cannot be
+    serialised, or a folder that cannot be written keeps it in this process only."""
+    calls = set(re.findall(r'custom_call @?"?([\w.]+)', text))
     if not all(LOADABLE_CALLS.fullmatch(call) for call in calls):
-        return
+        return False
     try:
         data = pickle.dumps(serialize_executable.serialize(compiled))
+    except (ValueError, NotImplementedError, pickle.PicklingError):
+        return False
+    return _write(path, data)
+
+
+def _write(path: pathlib.Path, data: bytes) -> bool:
+    """Write `data` to `path` atomically (a concurrent reader sees all or nothing)."""
+    try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(f".{os.getpid()}.part")
+        partial = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.part")
         partial.write_bytes(data)
         os.replace(partial, path)
-    except (OSError, ValueError, NotImplementedError, pickle.PicklingError):
-        pass
+    except OSError:
+        return False
+    return True

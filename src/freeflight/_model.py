@@ -239,7 +239,8 @@ class Model:
         set_("units", _frozen(self.units))
         set_("periodic", _frozen({k: float(v) for k, v in dict(self.periodic).items()}))
         self._validate()
-        check_functions(self)
+        if not _CATALOG_IMPORT:
+            check_functions(self)
 
     def _validate(self):
         where = f"model {self.name!r}"
@@ -501,6 +502,12 @@ def _trace(model: Model, function: str, fn: Callable, coefficients: tuple[str, .
             f"coefficients: {', '.join(coefficients)}; inputs: {', '.join(inputs) or 'none'}") from None
     except Exception as error:  # noqa: BLE001 - any other mistake, on one line
         raise ModelError(f"{where} raised {type(error).__name__}: {_one_line(error)}{_at(error)}") from None
+
+
+#: True while freeflight imports its catalog (`freeflight.models`): its models are
+#: not traced at import (a third of a second of every process), the tests trace them
+#: (``tests/test_models_catalog.py``); a model a user builds is traced when built.
+_CATALOG_IMPORT = False
 
 
 def check_functions(model: Model) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
+from .. import _model
 from .._errors import ModelError
 from .._model import Model
 
@@ -41,10 +42,14 @@ def names() -> tuple[str, ...]:
 
 
 def _discover():
-    for name in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-        module = importlib.import_module(f"{__name__}.{name}")
-        if isinstance(getattr(module, "MODEL", None), Model):
-            register(module.MODEL)
+    _model._CATALOG_IMPORT = True  # freeflight's own models: traced by the tests, not at every import
+    try:
+        for name in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+            module = importlib.import_module(f"{__name__}.{name}")
+            if isinstance(getattr(module, "MODEL", None), Model):
+                register(module.MODEL)
+    finally:
+        _model._CATALOG_IMPORT = False
 
 
 _discover()
