@@ -12,7 +12,8 @@ sees it), on the bundled four Gemini-like flights (12 unknowns, 24 stations each
 - the first call ever (an empty cache folder);
 - SciPy: a fresh Python process that reads the CSV and fits it with
   ``least_squares(method="lm")`` around ``solve_ivp`` (`peers.scipy_fit`), from
-  freeflight's solution with every unknown 10% off (a near start).
+  freeflight's solution with every unknown `--scipy-offset` off (default 10%; 0: from
+  the solution itself, SciPy's least work).
 
 Rounds alternate the calls, so load affects them alike; medians are reported.
 ``--baseline DIR`` also runs the warm and first calls with the freeflight source of
@@ -76,6 +77,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--baseline", help="a checkout of an earlier freeflight; its src/ is timed alike")
+    parser.add_argument("--scipy-offset", type=float, default=0.1, help="SciPy's start: the solution this far off")
+    parser.add_argument("--scipy-only", action="store_true", help="time the SciPy process only")
     args = parser.parse_args(argv)
 
     import freeflight as ff
@@ -95,12 +98,12 @@ def main(argv=None):
         write_csv(shorter, [r for flight in by_flight.values() for r in flight[:-2]])
 
         solution = ff.fit("pitch-cubic", gemini)
-        start = json.dumps(C.offset({n: solution.parameters[n].value for n in solution.free}, 0.1))
+        start = json.dumps(C.offset({n: solution.parameters[n].value for n in solution.free}, args.scipy_offset))
         scipy_code = SCIPY.format(bench=str(C.HERE), csv=gemini, start=start)
 
         env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
-        trees = {"freeflight": None}
-        if args.baseline:
+        trees = {} if args.scipy_only else {"freeflight": None}
+        if args.baseline and not args.scipy_only:
             trees["baseline"] = os.path.join(os.path.abspath(args.baseline), "src")
 
         def freeflight(tree, path, cache):
@@ -120,7 +123,8 @@ def main(argv=None):
             times.setdefault(label, []).append(seconds)
 
         for round_ in range(args.rounds):
-            note("scipy: fresh process, 4 flights", wall([sys.executable, "-c", scipy_code], env)[0])
+            note(f"scipy: fresh process, 4 flights, {args.scipy_offset:.0%} off",
+                 wall([sys.executable, "-c", scipy_code], env)[0])
             for tree in trees:
                 note(f"{tree}: warm, 4 flights", freeflight(tree, gemini, warmed[tree])[0])
                 note(f"{tree}: warm, 1 flight", freeflight(tree, one, warmed[tree])[0])
@@ -132,12 +136,14 @@ def main(argv=None):
                 note(f"{tree}: first call ever, 4 flights", freeflight(tree, gemini, empty)[0])
                 shutil.rmtree(empty)
 
-    scipy = statistics.median(times["scipy: fresh process, 4 flights"])
+    scipy = statistics.median(times[f"scipy: fresh process, 4 flights, {args.scipy_offset:.0%} off"])
     table = [{"call": label, "median_s": statistics.median(v), "min_s": min(v), "max_s": max(v),
               "scipy_over_this": scipy / statistics.median(v), "rounds": v} for label, v in times.items()]
     print(C.table(table, ["call", "median_s", "min_s", "max_s", "scipy_over_this"],
                   f"B10: fresh processes, wall clock, median of {args.rounds} alternating rounds"))
-    path = C.write("b10_one_off", {"rows": table, "rounds": args.rounds, "baseline": args.baseline})
+    name = "b10_one_off" + (f"_scipy_{args.scipy_offset:g}" if args.scipy_only else "")
+    path = C.write(name, {"rows": table, "rounds": args.rounds, "baseline": args.baseline,
+                          "scipy_offset": args.scipy_offset})
     print(f"\nwrote {path}")
 
 
