@@ -145,9 +145,7 @@ def identity(obj, _seen=None) -> str:
         return f"partial({identity(obj.func, seen)},{identity(obj.args, seen)},{identity(obj.keywords, seen)})"
     if isinstance(obj, types.MethodType):
         return f"method({identity(obj.__func__, seen)},{identity(obj.__self__, seen)})"
-    if isinstance(obj, types.FunctionType):
-        if obj.__name__ == "<lambda>" and _defined_in(obj) == obj.__module__ and obj.__module__ == "__main__":
-            raise Unstable("a lambda of __main__")
+    if isinstance(obj, types.FunctionType):  # one typed at a prompt has no file: `_defined_in` refuses it
         cells = tuple(c.cell_contents for c in obj.__closure__ or () if _filled(c))
         return (f"function({_defined_in(obj)}:{obj.__qualname__}:{obj.__code__.co_firstlineno},"
                 f"{identity(cells, seen)},{identity(obj.__defaults__, seen)},{identity(obj.__kwdefaults__, seen)})")
@@ -170,8 +168,9 @@ def _filled(cell) -> bool:
 
 
 def key_of(name: str, static, leaves) -> str | None:
-    """The file name of program `name` of `static` for array `leaves`, or None
-    where `static` has no stable identity (the program stays in this process)."""
+    """The identity of program `name` of `static` for array `leaves` (a digest,
+    the name of its ``.key`` file), or None where `static` has no stable text (the
+    program stays in this process)."""
     try:
         text = identity(static)
     except Unstable:
