@@ -69,8 +69,9 @@ def _file_digest(path: str) -> str:
 @functools.lru_cache(maxsize=1)
 def environment() -> str:
     """What every stored program depends on beyond its own objects: freeflight's
-    source files, the libraries' versions, Python's, the devices, the processor and
-    JAX's precision."""
+    source files, the libraries' versions, Python's, the devices, the processor,
+    XLA's flags (``XLA_FLAGS``: they change how a program is compiled) and JAX's
+    precision."""
     digest = hashlib.sha256()
     for path in sorted(_PACKAGE.rglob("*.py")):
         digest.update(str(path.relative_to(_PACKAGE)).encode() + b"\0" + path.read_bytes())
@@ -83,6 +84,7 @@ def environment() -> str:
     device = jax.devices()[0]
     return "|".join([digest.hexdigest()[:20], *versions, f"python={sys.version_info[:3]}",
                      f"{device.platform}:{getattr(device, 'device_kind', '')}:{len(jax.devices())}", _processor(),
+                     f"xla={' '.join(sorted(os.environ.get('XLA_FLAGS', '').split()))}",
                      f"x64={jax.config.jax_enable_x64}"])
 
 
