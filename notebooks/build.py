@@ -4,9 +4,10 @@ The notebooks are generated, not edited by hand, so that they stay plain and
 reviewable. ``--execute`` runs each at full size and stores its outputs (figures and
 tables visible on the repository page); the committed notebooks are stored so.
 Each reproduces one of Chapman & Kirk's cases and reads ``FREEFLIGHT_NOTEBOOK_SMALL=1``
-to run at a small size (the test suite executes them that way and checks that the
-committed cells are what this file writes, `tests/test_notebooks.py`). Why a
-generator and not jupytext pairing: `notebooks/README.md`.
+to run at a small size for a quick check. The test suite executes them at full size
+and checks that the committed cells are what this file writes
+(`tests/test_notebooks.py`). Why a generator and not jupytext pairing:
+`notebooks/README.md`.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ try:
 except ImportError:  # where it is not re-exported at the top
     from freeflight._synthesize import synthesize
 
-SMALL = os.environ.get("FREEFLIGHT_NOTEBOOK_SMALL") == "1"  # the test suite runs a small version
+SMALL = os.environ.get("FREEFLIGHT_NOTEBOOK_SMALL") == "1"  # a small version, for a quick check
 plt.rcParams.update({"figure.figsize": (7.5, 3.6), "axes.grid": True, "grid.alpha": 0.3})'''
 
 

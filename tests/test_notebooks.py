@@ -1,10 +1,13 @@
-"""The example notebooks run from top to bottom (at their small size), so they cannot rot;
-and they are what `notebooks/build.py` writes.
+"""The example notebooks run from top to bottom at full size, as a reader runs them, so
+they cannot rot; and they are what `notebooks/build.py` writes.
 
-Each notebook runs in its own kernel with ``FREEFLIGHT_NOTEBOOK_SMALL=1``, two at a time
-(``FREEFLIGHT_NOTEBOOK_JOBS``). A notebook whose prerequisites are not importable yet
-is skipped with the reason. Set ``FREEFLIGHT_SKIP_NOTEBOOKS=1`` to skip them all (they
-are the slowest tests: a kernel start and a few compilations each).
+Each notebook runs in its own kernel, two at a time (``FREEFLIGHT_NOTEBOOK_JOBS``). A
+notebook whose prerequisites are not importable yet is skipped with the reason. These
+are the slowest tests (a kernel start and several compilations each: about 8 minutes
+of CPU at full size, 6.5 at the small size, on the 2-core machine), marked ``slow``;
+the plain ``pytest`` that CI runs includes them. For a quicker loop:
+``pytest -m "not slow"`` leaves them out, ``FREEFLIGHT_NOTEBOOK_SMALL=1`` runs them at
+a small size, ``FREEFLIGHT_SKIP_NOTEBOOKS=1`` skips them.
 """
 
 import asyncio
@@ -66,7 +69,8 @@ def _missing(name):
 SKIP_ALL = os.environ.get("FREEFLIGHT_SKIP_NOTEBOOKS") == "1"
 # Kernels compile mostly on one core each: two at a time halve the wall time on two cores.
 JOBS = int(os.environ.get("FREEFLIGHT_NOTEBOOK_JOBS", min(2, os.cpu_count() or 1)))
-KERNEL_ENV = {"FREEFLIGHT_NOTEBOOK_SMALL": "1", "JAX_PLATFORMS": "cpu"}
+SMALL = os.environ.get("FREEFLIGHT_NOTEBOOK_SMALL") == "1"
+KERNEL_ENV = {"FREEFLIGHT_NOTEBOOK_SMALL": "1" if SMALL else "0", "JAX_PLATFORMS": "cpu"}
 # The kernels inherit $FREEFLIGHT_CACHE (tests/conftest.py): their `import freeflight`
 # shares the run's compilation cache.
 
@@ -90,7 +94,8 @@ async def _execute_all(names, folder):
 
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
-    """Every notebook whose prerequisites exist, executed at the small size."""
+    """Every notebook whose prerequisites exist, executed (at full size unless
+    ``FREEFLIGHT_NOTEBOOK_SMALL=1``)."""
     names = [n for n in sorted(PREREQUISITES) if not _missing(n)]
     saved = {k: os.environ.get(k) for k in KERNEL_ENV}
     os.environ.update(KERNEL_ENV)  # the kernels inherit it
@@ -104,6 +109,7 @@ def executed(tmp_path_factory):
                 os.environ[key] = value
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(SKIP_ALL, reason="FREEFLIGHT_SKIP_NOTEBOOKS=1")
 @pytest.mark.parametrize("name", sorted(PREREQUISITES))
 def test_notebook_runs(name, request):
