@@ -34,7 +34,8 @@ def test_import_turns_the_cache_on_and_leaves_equinox_alone(tmp_path):
     out = run(tmp_path / "cache")
     assert out["on"] and out["converged"]
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "cache").iterdir())
-    assert "jit_window" in stored and "jit_solve_flight" in stored  # the solve itself, checks and all
+    # the solve itself (named with its environment's digest, freeflight._compiled), checks and all
+    assert any(name.startswith("jit_window_") for name in stored) and "jit_solve_flight" in stored
     assert len(list((tmp_path / "cache" / "programs" / "default").glob("*.bin"))) == 2  # (freeflight._compiled)
     assert out["equinox"] == "raise"  # a user's own equinox programs keep equinox's default
 

@@ -202,6 +202,28 @@ def test_a_damaged_file_is_compiled_again_and_replaced(folder):
     np.testing.assert_array_equal(third, first)
 
 
+def test_a_new_environment_stores_its_program_although_jax_cache_has_the_same_text(folder, monkeypatch):
+    """A new freeflight release (or library version) changes the environment but often
+    not the program's text, which JAX's cache keys: each environment still compiles
+    and stores its own executable, and the next process loads it (the programs were
+    once named without the environment, and from the third environment on none was
+    stored: every process traced the solve twice and took JAX's cached one)."""
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # JAX's cache keeps it too
+    try:
+        first, _ = _run(_program(folder))
+        for release in ("1", "2", "3"):
+            monkeypatch.setattr(_compiled, "environment", lambda release=release: f"freeflight {release}")
+            value, times = _run(_program(folder))
+            assert "store" in times, release
+            np.testing.assert_array_equal(value, first)
+            value, times = _run(_program(folder))  # the next process of that release
+            assert "load" in times and "trace" not in times, release
+            np.testing.assert_array_equal(value, first)
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
 def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):
     monkeypatch.setattr(_compiled, "cache_folder", lambda: None)
     _, times = _run(_program(tmp_path))

@@ -299,11 +299,15 @@ class Program:
         if device is not None:
             placed = jax.sharding.SingleDeviceSharding(device)
             avals = [jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=placed) for a in avals]
-        # Where JAX's cache has the program but the folder lost its file, it is compiled
-        # once more under a second name: an executable from JAX's cache cannot be stored.
+        # The name carries the environment's digest, so that JAX's persistent cache (whose
+        # key knows neither freeflight's source nor the libraries beside JAX) never holds
+        # a program of this environment that the folder lacks, unless the folder lost
+        # its file: then it is compiled once more under a second name, since an
+        # executable from JAX's cache cannot be stored.
+        tag = hashlib.sha256(environment().encode()).hexdigest()[:10]
         for again in ("", "_again")[: 2 if folder is not None else 1]:
             flat = self._flat(treedef)
-            flat.__name__ = flat.__qualname__ = f"{self.name.replace('-', '_')}{again}"
+            flat.__name__ = flat.__qualname__ = f"{self.name.replace('-', '_')}{again}_{tag}"
             with spent("trace"), checks_as_nan():
                 lowered = jax.jit(flat).lower(*avals)
             if folder is None:
