@@ -11,8 +11,10 @@ folder, as it does for a user in ``~/.cache/freeflight/jax`` (`freeflight._cache
 
 from __future__ import annotations
 
+import gc
 import os
 import shutil
+import sys
 import tempfile
 
 _OWN = "FREEFLIGHT_TEST_CACHE_OWNER"
@@ -22,6 +24,34 @@ if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get("FREEFLIGHT_CA
     os.environ[_OWN] = str(os.getpid())  # the workers inherit both
 
 import freeflight  # noqa: E402,F401  (turns the cache on in that folder)
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+
+def _release_programs() -> None:
+    """Drop every compiled program this process holds: JAX's in-memory caches and
+    freeflight's memoised programs (every ``cache_clear`` of its modules).
+
+    Each compiled program keeps its machine code in memory maps of its own (~700 for
+    one fit's solve on the CPU), freed only with the program. A pytest-xdist worker
+    that runs half the suite kept thousands of programs and passed Linux's limit of
+    65,530 maps per process (``vm.max_map_count``): the next compilation crashed the
+    worker (SIGSEGV in JAX's cache write, CI at 97%). The next file loads what it needs
+    from the run's cache folder again."""
+    jax.clear_caches()
+    for name, module in list(sys.modules.items()):
+        if name == "freeflight" or name.startswith("freeflight."):
+            for value in list(vars(module).values()):
+                clear = getattr(value, "cache_clear", None)
+                if callable(clear):
+                    clear()
+    gc.collect()
+
+
+@pytest.hookimpl(trylast=True)  # after pytest has torn down the file's fixtures
+def pytest_runtest_teardown(item, nextitem):
+    if nextitem is None or nextitem.path != item.path:  # the last test of its file
+        _release_programs()
 
 
 def pytest_unconfigure(config):
