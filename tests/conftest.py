@@ -34,8 +34,8 @@ def _release_programs() -> None:
 
     Each compiled program keeps its machine code in memory maps of its own (~700 for
     one fit's solve on the CPU), freed only with the program. A pytest-xdist worker
-    that runs half the suite kept thousands of programs and passed Linux's limit of
-    65,530 maps per process (``vm.max_map_count``): the next compilation crashed the
+    that runs half the suite kept every program its caches held (some ninety suffice)
+    and passed Linux's limit of 65,530 maps per process (``vm.max_map_count``): the next compilation crashed the
     worker (SIGSEGV in JAX's cache write, CI at 97%). The next file loads what it needs
     from the run's cache folder again."""
     jax.clear_caches()
