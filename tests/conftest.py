@@ -7,14 +7,17 @@ run's first process to compile a program stores it in one folder
 (``$FREEFLIGHT_CACHE``, made here for the run before freeflight is imported, removed
 at its end); the others load it. ``import freeflight`` turns the cache on in that
 folder, as it does for a user in ``~/.cache/freeflight/jax`` (`freeflight._cache`).
+
+Each file's programs are released at its end (`freeflight.release_programs`): a
+pytest-xdist worker runs half the suite and meets more distinct programs than a
+user's session, and JAX's in-memory caches (of `simulate`, `jacobian`) are bounded
+by nothing but that. The next file loads what it needs from the run's folder.
 """
 
 from __future__ import annotations
 
-import gc
 import os
 import shutil
-import sys
 import tempfile
 
 _OWN = "FREEFLIGHT_TEST_CACHE_OWNER"
@@ -23,35 +26,14 @@ if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get("FREEFLIGHT_CA
     os.environ["FREEFLIGHT_CACHE"] = tempfile.mkdtemp(prefix="freeflight-test-cache-")
     os.environ[_OWN] = str(os.getpid())  # the workers inherit both
 
-import freeflight  # noqa: E402,F401  (turns the cache on in that folder)
-import jax  # noqa: E402
+import freeflight  # noqa: E402  (turns the cache on in that folder)
 import pytest  # noqa: E402
-
-
-def _release_programs() -> None:
-    """Drop every compiled program this process holds: JAX's in-memory caches and
-    freeflight's memoised programs (every ``cache_clear`` of its modules).
-
-    Each compiled program keeps its machine code in memory maps of its own (~700 for
-    one fit's solve on the CPU), freed only with the program. A pytest-xdist worker
-    that runs half the suite kept every program its caches held (some ninety suffice)
-    and passed Linux's limit of 65,530 maps per process (``vm.max_map_count``): the next compilation crashed the
-    worker (SIGSEGV in JAX's cache write, CI at 97%). The next file loads what it needs
-    from the run's cache folder again."""
-    jax.clear_caches()
-    for name, module in list(sys.modules.items()):
-        if name == "freeflight" or name.startswith("freeflight."):
-            for value in list(vars(module).values()):
-                clear = getattr(value, "cache_clear", None)
-                if callable(clear):
-                    clear()
-    gc.collect()
 
 
 @pytest.hookimpl(trylast=True)  # after pytest has torn down the file's fixtures
 def pytest_runtest_teardown(item, nextitem):
     if nextitem is None or nextitem.path != item.path:  # the last test of its file
-        _release_programs()
+        freeflight.release_programs()
 
 
 def pytest_unconfigure(config):

@@ -6,6 +6,7 @@ program's identity is the same text in every process and refuses what has none."
 
 from __future__ import annotations
 
+import collections
 import csv
 import functools
 import hashlib
@@ -222,6 +223,48 @@ def test_a_new_environment_stores_its_program_although_jax_cache_has_the_same_te
             np.testing.assert_array_equal(value, first)
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
+def _programs(folder, count):
+    tag = float(int(hashlib.sha256(str(folder).encode()).hexdigest()[:8], 16))
+    return [_compiled.Program("solve", functools.partial(_solve, tag=tag + i), str(folder)) for i in range(count)]
+
+
+def test_a_process_holds_at_most_held_programs_and_loads_a_dropped_one_again(folder, monkeypatch):
+    """Every executable keeps memory maps of its own; a process that kept all it met
+    passed Linux's limit of them and crashed. The least recently called beyond
+    `HELD` is dropped and comes back from the folder."""
+    monkeypatch.setattr(_compiled, "HELD", 2)
+    monkeypatch.setattr(_compiled, "_HELD", collections.OrderedDict())
+    programs = _programs(folder, 3)
+    first = [_run(program)[0] for program in programs]
+    assert len(_compiled._HELD) == 2
+    value, times = _run(programs[0])  # dropped: loaded again, not traced
+    assert "load" in times and "trace" not in times
+    np.testing.assert_array_equal(value, first[0])
+    value, times = _run(programs[2])  # still held
+    assert not times.keys() & {"load", "trace", "compile"}
+    np.testing.assert_array_equal(value, first[2])
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="counts Linux's memory maps")
+def test_release_programs_gives_their_memory_back(folder):
+    def maps():
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+
+    _run(_programs(folder, 1)[0])  # what the first program of a process sets up once
+    ff.release_programs()
+    before = maps()
+    programs = _programs(folder / "more", 3)
+    for program in programs:
+        _run(program)
+    grown = maps()
+    ff.release_programs()
+    assert not _compiled._HELD
+    assert grown > before and maps() <= before + 0.1 * (grown - before), (before, grown, maps())
+    value, times = _run(programs[0])  # and it still runs: loaded from the folder
+    assert "load" in times
 
 
 def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):

@@ -44,6 +44,7 @@ from ._errors import (  # noqa: E402
 from ._fit import fit as fit, solve as solve  # noqa: E402
 from ._batch import BatchResult as BatchResult, fit_batch as fit_batch  # noqa: E402
 from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
+from ._compiled import release_programs as release_programs  # noqa: E402
 from ._cpu import use_cpu_cores as use_cpu_cores  # noqa: E402
 from ._model import Model as Model  # noqa: E402
 from ._parameters import Layout as Layout  # noqa: E402

@@ -24,13 +24,16 @@ holds: load only a folder you trust (your own).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import enum
 import functools
+import gc
 import hashlib
 import importlib.metadata
 import inspect
+import itertools
 import os
 import pathlib
 import pickle
@@ -235,14 +238,56 @@ def spent(phase: str):
             stack[-1][1] = now
 
 
-# -- programs -----------------------------------------------------------------------------
+# -- programs ----------------------------------------------------------------------------
+
+#: Compiled executables a process holds at most, all programs together: beyond, the
+#: least recently called is dropped, and loaded from disk again (~1 s) if called
+#: again. Each keeps its machine code in memory maps of its own (~630 for the solve of
+#: a fit on the CPU), and Linux refuses a process more than ``vm.max_map_count``
+#: (65,530): a long session that met a hundred programs crashed in its next
+#: compilation. 32 fit solves hold ~20,000 maps.
+HELD = 32
+
+_HELD: collections.OrderedDict = collections.OrderedDict()  # (program, signature, device) -> compiled
+_HELD_LOCK = threading.Lock()
+_PROGRAMS = itertools.count()  # each Program's own number in `_HELD`'s keys (an id may be reused)
+
+
+def _held(key):
+    with _HELD_LOCK:
+        compiled = _HELD.get(key)
+        if compiled is not None:
+            _HELD.move_to_end(key)
+        return compiled
+
+
+def _hold(key, compiled) -> None:
+    with _HELD_LOCK:
+        _HELD[key] = compiled
+        _HELD.move_to_end(key)
+        while len(_HELD) > HELD:
+            _HELD.popitem(last=False)
+
+
+def release_programs() -> None:
+    """Drop every compiled program this process holds: freeflight's (`HELD` at most)
+    and JAX's in-memory caches. Each program keeps memory (its machine code in memory
+    maps of its own, ~630 for a fit's solve); the next call of a dropped one loads it
+    from the cache folder again (``$FREEFLIGHT_CACHE``; traced and compiled again
+    where that is off). For long sessions that compile many distinct models or
+    station layouts outside `fit`'s own programs (`simulate`, `jacobian`)."""
+    with _HELD_LOCK:
+        _HELD.clear()
+    jax.clear_caches()
+    gc.collect()
 
 
 class Program:
     """`function(*args)` (pytrees of arrays in, pytrees of arrays out) compiled once
     per shapes and kept on disk under its identity where `static` (the objects it
     closes over) has one. Called with its arguments; returns the flat leaves of its
-    outputs (`output_structure` rebuilds them where needed).
+    outputs (`output_structure` rebuilds them where needed). The process holds the
+    `HELD` executables called last, of all programs.
 
     - `name`: the program's name among those of the same `static`.
     - `function`: the Python function; `static` fixes everything but its arrays.
@@ -250,7 +295,7 @@ class Program:
 
     def __init__(self, name: str, function: Callable, static):
         self.name, self.function, self.static = name, function, static
-        self._ready: dict = {}  # (signature, device) -> compiled
+        self._number = next(_PROGRAMS)
         self._structures: dict = {}  # signature -> output structure, once traced here
 
     @staticmethod
@@ -267,10 +312,11 @@ class Program:
     def __call__(self, *args, device=None) -> list:
         leaves, treedef = jax.tree.flatten(args)
         leaves = [a if hasattr(a, "dtype") else np.asarray(a) for a in leaves]
-        signature = self._signature(leaves, treedef)
-        compiled = self._ready.get((signature, device))
+        key = (self._number, self._signature(leaves, treedef), device)
+        compiled = _held(key)
         if compiled is None:
-            compiled = self._ready[(signature, device)] = self._prepare(leaves, treedef, device)
+            compiled = self._prepare(leaves, treedef, device)
+            _hold(key, compiled)
         with spent("solve"):
             out = compiled(*leaves)
             jax.block_until_ready(out)
