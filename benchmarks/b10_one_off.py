@@ -10,6 +10,8 @@ sees it), on the bundled four Gemini-like flights (12 unknowns, 24 stations each
   each dropped: the same station bucket), its first call on a cache that only
   ``gemini.csv`` warmed;
 - the first call ever (an empty cache folder);
+- three files in one warm call (``freeflight fit gemini.csv gemini22.csv run582.csv``),
+  against the three calls it replaces;
 - SciPy: a fresh Python process that reads the CSV and fits it with
   ``least_squares(method="lm")`` around ``solve_ivp`` (`peers.scipy_fit`), from
   freeflight's solution with every unknown `--scipy-offset` off (default 10%; 0: from
@@ -109,7 +111,8 @@ def main(argv=None):
         def freeflight(tree, path, cache):
             code = "import sys; from freeflight.cli import entry; sys.exit(entry())"
             extra = {"PYTHONPATH": trees[tree]} if trees[tree] else {}
-            return wall([sys.executable, "-c", code, "fit", path, "--model", "pitch-cubic", "--quiet"],
+            paths = [path] if isinstance(path, str) else list(path)
+            return wall([sys.executable, "-c", code, "fit", *paths, "--model", "pitch-cubic", "--quiet"],
                         {**env, **extra, "FREEFLIGHT_CACHE": cache})
 
         warmed = {}
@@ -128,6 +131,9 @@ def main(argv=None):
             for tree in trees:
                 note(f"{tree}: warm, 4 flights", freeflight(tree, gemini, warmed[tree])[0])
                 note(f"{tree}: warm, 1 flight", freeflight(tree, one, warmed[tree])[0])
+                if tree == "freeflight":  # the earlier source fits one file per call
+                    note(f"{tree}: warm, 3 files in one call (4 flights, 4 flights of 22 stations, 1 flight)",
+                         freeflight(tree, [gemini, shorter, one], warmed[tree])[0])
                 copy = os.path.join(folder, f"copy-{tree}-{round_}")
                 shutil.copytree(warmed[tree], copy)
                 note(f"{tree}: new file, 22 stations, first call", freeflight(tree, shorter, copy)[0])

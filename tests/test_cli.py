@@ -246,6 +246,63 @@ def test_outputs_into_missing_folder_are_refused_before_fitting(gemini, tmp_path
     assert out == ""
 
 
+def _shortened(source, path, drop=2):
+    """`source` (a data file) without the last `drop` stations of each flight."""
+    import csv
+
+    with open(source, newline="") as f:
+        rows = list(csv.DictReader(f))
+    counts = {}
+    for row in rows:
+        counts[row["flight"]] = counts.get(row["flight"], 0) + 1
+    seen, kept = {}, []
+    for row in rows:
+        seen[row["flight"]] = seen.get(row["flight"], 0) + 1
+        if seen[row["flight"]] <= counts[row["flight"]] - drop:
+            kept.append(row)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(kept)
+    return path
+
+
+def test_several_files_are_fitted_each_alone_as_its_own_call_would(gemini, tmp_path, capsys):
+    """A loop over files in one process (issue 21): the import and the compiled solve
+    are paid once; each file's result is the one its own call gives."""
+    short = _shortened(gemini, tmp_path / "short.csv")
+    (tmp_path / "fits").mkdir()
+    status, out, err = run(["fit", gemini, short, "--model", "pitch-cubic", "--quiet",
+                            "--json", tmp_path / "fits" / "{name}.json"], capsys)
+    assert status == 0, err
+    assert out.index(f"# {gemini}\n") < out.index(f"# {short}\n")
+    assert out.count("## Fit of `pitch-cubic` to 4 flight(s)") == 2
+    status, _, err = run(["fit", short, "--model", "pitch-cubic", "--quiet", "--json", tmp_path / "alone.json"], capsys)
+    assert status == 0, err
+    alone = json.loads((tmp_path / "alone.json").read_text())
+    together = json.loads((tmp_path / "fits" / "short.json").read_text())
+    assert together["iterations"] == alone["iterations"]
+    for name, parameter in alone["parameters"].items():
+        assert together["parameters"][name]["value"] == pytest.approx(parameter["value"], rel=1e-12, abs=1e-15)
+    assert json.loads((tmp_path / "fits" / "gemini.json").read_text())["n_observations"] == 96
+
+
+@pytest.mark.parametrize("case", ["no {name}", "stdout", "same name", "second missing"])
+def test_several_files_are_all_checked_before_the_first_fit(case, gemini, tmp_path, capsys):
+    other = tmp_path / "other"
+    other.mkdir()
+    second = other / ("gemini.csv" if case == "same name" else "second.csv")
+    shutil.copy(gemini, second)
+    json_option = {"no {name}": tmp_path / "fit.json", "stdout": "-"}.get(case, tmp_path / "{name}.json")
+    if case == "second missing":
+        second.unlink()
+    status, out, err = run(["fit", gemini, second, "--model", "pitch-cubic", "--json", json_option], capsys)
+    fragment = {"no {name}": "{name}", "stdout": "one data file only", "same name": "same name",
+                "second missing": "second.csv"}[case]
+    assert_one_line_error(status, err, fragment)
+    assert out == "" and not list(tmp_path.glob("*.json"))
+
+
 # -- a user's model from a file ------------------------------------------------------------------
 
 DECAY_FILE = '''

@@ -3,7 +3,7 @@
 Usage (see ``docs/cli.md``)::
 
     freeflight demo [--out DIR] [--data DIR] [--force]
-    freeflight fit DATA.csv --model NAME [--fix NAME=VALUE ...] [--per-flight NAME ...]
+    freeflight fit DATA.csv [DATA.csv ...] --model NAME [--fix NAME=VALUE ...] [--per-flight NAME ...]
                    [--free NAME ...] [--guess NAME=VALUE ...] [--json OUT] [--report DIR]
                    [--force] [--quiet]
     freeflight diagnose DATA.csv --model NAME [same options]
@@ -189,7 +189,8 @@ def _write_json(subject, args, table=None, intervals=None) -> None:
     if args.json == "-":
         _print(text, end="")
         return
-    write_text(args.json, text, label="--json", inputs=[args.data], replace=args.force, how="--force")
+    write_text(args.json, text, label="--json", inputs=list(getattr(args, "inputs", None) or [args.data]),
+               replace=args.force, how="--force")
     _announce(args, f"json: {args.json}")
 
 
@@ -317,10 +318,12 @@ def _noise_options(args) -> dict:
     return {"noise": noise, "interpolation": interpolation or None}
 
 
-def _load_inputs(args):
+def _load_inputs(args, model=None):
+    """The flights of ``args.data`` and the model of ``--model`` (`model`: loaded
+    already), after every output has been checked."""
     from ._data import read_flights
 
-    inputs = [args.data]
+    inputs = list(getattr(args, "inputs", None) or [args.data])  # a fit of several files: all of them
     if args.json is not None:  # every output is checked before any work
         _check_output(args.json, "--json", args, inputs)
     if args.report is not None:
@@ -333,7 +336,7 @@ def _load_inputs(args):
 
             raise DataError(f"--json {args.json}: inside the --report folder, which is replaced as a whole")
     flights = read_flights(args.data, columns=_renames(args.columns))
-    model = load_model(args.model)
+    model = load_model(args.model) if model is None else model
     if getattr(args, "length_unit", "") is None:  # the model's own unit (SI range models: m), else ft
         args.length_unit = model.length_unit or "ft"
     return flights, model
@@ -428,16 +431,75 @@ def _validate(model, flights, options) -> None:
                 raise ParameterError(f"--guess {name!r}: {resolved} is fixed")
 
 
+#: Where ``--json`` and ``--report`` of a fit of several files put each file's outputs.
+NAME_FIELD = "{name}"
+
+
+def _per_file(args) -> list[argparse.Namespace]:
+    """The command of each data file of ``freeflight fit A.csv B.csv ...``: its own
+    ``--json`` and ``--report`` (`NAME_FIELD` replaced by the file's name without its
+    suffix; required with several files, as is a distinct name for each file)."""
+    import copy
+
+    paths = list(args.data)
+    several = len(paths) > 1
+    names = [pathlib.Path(path).stem for path in paths]
+    if several:
+        for option, value in (("--json", args.json), ("--report", args.report)):
+            if value == "-":
+                raise ParameterError(f"{option} -: one data file only; give a path with {NAME_FIELD} "
+                                     f"(e.g. fits/{NAME_FIELD}.json) for {len(paths)} files")
+            if value is not None and NAME_FIELD not in value:
+                raise ParameterError(f"{option} {value}: {len(paths)} data files need {NAME_FIELD} in the path, "
+                                     f"replaced by each file's name (e.g. fits/{NAME_FIELD}{'.json' if option == '--json' else ''})")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice and (args.json is not None or args.report is not None):
+            raise ParameterError(f"data files of the same name ({', '.join(twice)}): their outputs would collide")
+    jobs = []
+    for path, name in zip(paths, names):
+        job = copy.copy(args)
+        job.data, job.inputs = path, paths
+        for option in ("json", "report"):
+            value = getattr(args, option)
+            if value not in (None, "-"):
+                setattr(job, option, value.replace(NAME_FIELD, name))
+        jobs.append(job)
+    return jobs
+
+
 def command_fit(args) -> int:
-    from ._fit import check_options, fit
+    """``freeflight fit``: each data file fitted alone, one after another in this
+    process (the import and the compiled solve are paid once). Every file is read
+    and checked, and every output checked, before the first fit; the status is the
+    worst of the files'."""
+    from ._fit import check_options
 
     check_options(args.solver, args.max_iterations)
     args.reference_quantities = _reference(args)
-    began = time.perf_counter()
-    flights, model = _load_inputs(args)
-    read = time.perf_counter() - began
-    options = _fit_options(args)
-    _validate(model, flights, options)
+    model = load_model(args.model)
+    ready = []
+    for job in _per_file(args):
+        began = time.perf_counter()
+        flights, model = _load_inputs(job, model)
+        options = _fit_options(job)
+        _validate(model, flights, options)
+        ready.append((job, flights, options, time.perf_counter() - began))
+    status = EXIT_OK
+    for i, (job, flights, options, read) in enumerate(ready):
+        if len(ready) > 1:
+            _print(f"# {job.data}\n")
+            job.label, job.first = job.data, i == 0
+        try:
+            status = max(status, _fit_file(job, model, flights, options, read))
+        except FreeflightError as error:  # a failure of this file's fit: the next files go on
+            print(f"{PROG}: error: {job.data}: {_one_line(error)}", file=sys.stderr)
+            status = EXIT_BAD_INPUT
+    return status
+
+
+def _fit_file(args, model, flights, options, read: float) -> int:
+    from ._fit import fit
+
     _announce(args, f"fitting {model.name} to {len(flights)} flight(s) from {args.data}")
     log = None if args.quiet else IterationLog(sys.stderr, _channel_unit(model))
     result = fit(model, flights, **options, solver=args.solver, max_iterations=args.max_iterations,
@@ -450,20 +512,24 @@ def command_fit(args) -> int:
     _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result),
                    intervals)
     if args.timings:
-        _print_timings(result.timings, read, time.perf_counter() - began)
+        _print_timings(result.timings, read, time.perf_counter() - began, getattr(args, "label", ""),
+                       getattr(args, "first", True))
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
-def _print_timings(timings, read: float, outputs: float) -> None:
+def _print_timings(timings, read: float, outputs: float, label: str = "", imported: bool = True) -> None:
     """``--timings``: where the command's time went, on stderr (seconds; ``read``:
-    the file read and checked by the command and by the fit)."""
+    the file read and checked by the command and by the fit; `label`: which file of
+    several; `imported`: the import counts here, at the first of them)."""
     import freeflight
 
-    spent = {"import": freeflight._IMPORT_SECONDS, **timings, "outputs": outputs}
+    spent = {"import": freeflight._IMPORT_SECONDS} if imported else {}
+    spent.update({**timings, "outputs": outputs})
     spent["read"] = read + timings.get("read", 0.0)
     total = time.perf_counter() - freeflight._IMPORT_BEGAN
     parts = ", ".join(f"{phase} {seconds:.3g}" for phase, seconds in spent.items())
-    print(f"{PROG}: timings (s): {parts}; total {total:.3g} from the start of the import", file=sys.stderr)
+    print(f"{PROG}: timings (s){' of ' + label if label else ''}: {parts}; total {total:.3g} from the start of the "
+          "import", file=sys.stderr)
 
 
 def _diagnose(args, model, flights, options):
@@ -620,9 +686,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def _add_inputs(parser) -> None:
-    """The data, the model and the choices of unknowns: fit, diagnose and batch."""
-    parser.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
+def _add_inputs(parser, several: bool = False) -> None:
+    """The data (`several`: one or more files), the model and the choices of
+    unknowns: fit, diagnose and batch."""
+    if several:
+        parser.add_argument("data", metavar="DATA.csv", nargs="+",
+                            help="long-format CSV data file(s) (see docs/cli.md); several are fitted one after "
+                            f"another, each alone, in this one process: put {NAME_FIELD} in --json and --report")
+    else:
+        parser.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
     parser.add_argument("--model", required=True, metavar="NAME",
                         help="catalog model (see 'freeflight models') or path/to/file.py:Name (runs that file)")
     parser.add_argument("--fix", nargs="+", action="extend", metavar="NAME=VALUE",
@@ -643,8 +715,8 @@ def _add_inputs(parser) -> None:
                         "e.g. de=linear")
 
 
-def _add_fit_arguments(parser) -> None:
-    _add_inputs(parser)
+def _add_fit_arguments(parser, several: bool = False) -> None:
+    _add_inputs(parser, several)
     parser.add_argument("--per-flight", nargs="+", action="extend", metavar="NAME",
                         help="coefficients each flight fits its own value of (C3), or one flight (C3[run582])")
     parser.add_argument("--reference", nargs="+", action="extend", metavar="NAME=VALUE",
@@ -656,8 +728,10 @@ def _add_fit_arguments(parser) -> None:
     parser.add_argument("--length-unit", default=None, metavar="UNIT",
                         help="unit of the stations x, for report labels (default: the model's, m for the SI range "
                         "models six-dof and point-mass; else ft)")
-    parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead of the summary")
-    parser.add_argument("--report", metavar="DIR", help="write report.md with PNG figures to DIR")
+    named = f"; {NAME_FIELD} in it: the data file's name (fits/{NAME_FIELD}.json)" if several else ""
+    parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead "
+                        f"of the summary{named}")
+    parser.add_argument("--report", metavar="DIR", help=f"write report.md with PNG figures to DIR{named[:named.find(' (')]}")
     parser.add_argument("--intervals", choices=("linear", "profile"), default="linear",
                         help="confidence intervals of the shared coefficients: linear (value +- t stderr, in the "
                         "table; default) or profile (likelihood profiles: a table, JSON 'intervals', and their "
@@ -687,8 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(demo)
     demo.set_defaults(run=command_demo)
 
-    fit = commands.add_parser("fit", help="fit a model to a data file")
-    _add_fit_arguments(fit)
+    fit = commands.add_parser("fit", help="fit a model to a data file (or to each of several)")
+    _add_fit_arguments(fit, several=True)
     fit.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
                      help="budget of differential corrections (default 100)")
     fit.add_argument("--solver", default="auto", choices=("auto", "levenberg-marquardt", "damped-gauss-newton", "gauss-newton"),
