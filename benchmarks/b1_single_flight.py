@@ -31,7 +31,6 @@ import tempfile
 import time
 import warnings
 
-import numpy as np
 import optimistix as optx
 
 import _common as C

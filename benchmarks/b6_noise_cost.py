@@ -7,7 +7,7 @@ matrix-pencil SVD on 120 stations, left out); the bundled Gemini flights by `fit
 (which refits once at 100x tighter tolerances to check its integration) against the
 corrections alone (`solve`). Run: ``python benchmarks/b6_noise_cost.py``.
 """
-import time, warnings, numpy as np, freeflight as ff, platform, os, dataclasses
+import time, warnings, numpy as np, freeflight as ff, platform, os
 from freeflight._fit import solve
 warnings.simplefilter("ignore")
 model = ff.models.get("tricyclic")

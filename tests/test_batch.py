@@ -243,7 +243,6 @@ def test_each_flight_starts_from_its_better_candidate(batch):
     model = ff.models.get("pitch-cubic")
     alpha = np.stack([f.columns["alpha"] for f in GOOD])
     candidates = model.batch_start(model, STATIONS, {"alpha": alpha}, {})
-    chosen = []
     for i, flight in enumerate(GOOD):
         problem = ff.Problem.build(model, [flight])
         rows = [np.array([c[problem.layout.base[n]][i] if problem.layout.base[n] in c else 0.0 for n in problem.free])

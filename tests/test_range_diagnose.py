@@ -7,7 +7,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-import pytest
 
 import freeflight as ff
 from freeflight.models import _range, point_mass

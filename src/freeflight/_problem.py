@@ -42,7 +42,7 @@ import numpy as np
 from . import _evaluate
 from . import _policy as policy
 from ._blocks import Blocks
-from ._data import Flights, as_flights, for_model
+from ._data import Flights, for_model
 from ._errors import DataError, ParameterError, UnitsWarning
 from ._evaluate import Evaluation, Member
 from ._interpolate import resolve as resolve_interpolation

@@ -26,7 +26,6 @@ Conventions, stated once:
 from __future__ import annotations
 
 import dataclasses
-import math
 import types
 import warnings
 from collections.abc import Mapping
@@ -331,7 +330,7 @@ class FitResult:
 
         levels = ", ".join(level(c) for c in self.noise)
         if self.noise_model == "common":
-            return f"common, estimated (one sigma for every channel: the standard deviation)"
+            return "common, estimated (one sigma for every channel: the standard deviation)"
         if self.noise_model == "per-channel":
             return (f"per channel, estimated by maximum likelihood ({self.relaxations} relaxation(s)): {levels}")
         return f"known sigmas: {levels}" + (" (root mean square of the per-station sigmas)"

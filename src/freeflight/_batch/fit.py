@@ -22,7 +22,7 @@ from .. import _corrections
 from .. import _noise
 from .. import _policy as policy
 from .. import _statistics
-from .._data import as_flights, for_model
+from .._data import for_model
 from .._errors import FreeflightWarning, ParameterError
 from .._evaluate import Evaluation
 from .._problem import magnitude_problem

@@ -49,7 +49,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from .._data import as_flights, for_model
+from .._data import for_model
 from .._errors import FreeflightError, ParameterError
 from .._parameters import split_name
 from .._problem import Problem
