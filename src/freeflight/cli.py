@@ -728,10 +728,10 @@ def _add_fit_arguments(parser, several: bool = False) -> None:
     parser.add_argument("--length-unit", default=None, metavar="UNIT",
                         help="unit of the stations x, for report labels (default: the model's, m for the SI range "
                         "models six-dof and point-mass; else ft)")
-    named = f"; {NAME_FIELD} in it: the data file's name (fits/{NAME_FIELD}.json)" if several else ""
+    named = f"; {NAME_FIELD} in it: the data file's name" if several else ""
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md); - for stdout, instead "
-                        f"of the summary{named}")
-    parser.add_argument("--report", metavar="DIR", help=f"write report.md with PNG figures to DIR{named[:named.find(' (')]}")
+                        f"of the summary{named}{f' (fits/{NAME_FIELD}.json)' if several else ''}")
+    parser.add_argument("--report", metavar="DIR", help=f"write report.md with PNG figures to DIR{named}")
     parser.add_argument("--intervals", choices=("linear", "profile"), default="linear",
                         help="confidence intervals of the shared coefficients: linear (value +- t stderr, in the "
                         "table; default) or profile (likelihood profiles: a table, JSON 'intervals', and their "
