@@ -189,8 +189,7 @@ def _write_json(subject, args, table=None, intervals=None) -> None:
     if args.json == "-":
         _print(text, end="")
         return
-    write_text(args.json, text, label="--json", inputs=list(getattr(args, "inputs", None) or [args.data]),
-               replace=args.force, how="--force")
+    write_text(args.json, text, label="--json", inputs=_inputs(args), replace=args.force, how="--force")
     _announce(args, f"json: {args.json}")
 
 
@@ -318,12 +317,17 @@ def _noise_options(args) -> dict:
     return {"noise": noise, "interpolation": interpolation or None}
 
 
+def _inputs(args) -> list:
+    """The data files no output may replace: every file of a fit of several, else ``args.data``."""
+    return list(getattr(args, "inputs", None) or [args.data])
+
+
 def _load_inputs(args, model=None):
     """The flights of ``args.data`` and the model of ``--model`` (`model`: loaded
     already), after every output has been checked."""
     from ._data import read_flights
 
-    inputs = list(getattr(args, "inputs", None) or [args.data])  # a fit of several files: all of them
+    inputs = _inputs(args)
     if args.json is not None:  # every output is checked before any work
         _check_output(args.json, "--json", args, inputs)
     if args.report is not None:
@@ -456,9 +460,10 @@ def _per_file(args) -> list[argparse.Namespace]:
         if twice and (args.json is not None or args.report is not None):
             raise ParameterError(f"data files of the same name ({', '.join(twice)}): their outputs would collide")
     jobs = []
-    for path, name in zip(paths, names):
+    for i, (path, name) in enumerate(zip(paths, names)):
         job = copy.copy(args)
         job.data, job.inputs = path, paths
+        job.label, job.first = (path if several else ""), i == 0  # for --timings
         for option in ("json", "report"):
             value = getattr(args, option)
             if value not in (None, "-"):
@@ -485,10 +490,9 @@ def command_fit(args) -> int:
         _validate(model, flights, options)
         ready.append((job, flights, options, time.perf_counter() - began))
     status = EXIT_OK
-    for i, (job, flights, options, read) in enumerate(ready):
-        if len(ready) > 1:
+    for job, flights, options, read in ready:
+        if job.label:
             _print(f"# {job.data}\n")
-            job.label, job.first = job.data, i == 0
         try:
             status = max(status, _fit_file(job, model, flights, options, read))
         except FreeflightError as error:  # a failure of this file's fit: the next files go on
@@ -512,8 +516,7 @@ def _fit_file(args, model, flights, options, read: float) -> int:
     _write_outputs(args, result, result.summary(length_unit=args.length_unit), _coefficient_table(args, result),
                    intervals)
     if args.timings:
-        _print_timings(result.timings, read, time.perf_counter() - began, getattr(args, "label", ""),
-                       getattr(args, "first", True))
+        _print_timings(result.timings, read, time.perf_counter() - began, args.label, args.first)
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
