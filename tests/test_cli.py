@@ -525,6 +525,22 @@ def test_console_script_reports_bad_input_in_one_line(tmp_path):
     assert done.stderr.strip() == f"freeflight: error: {path}: file is empty"
 
 
+def test_console_script_writes_everything_before_it_ends(gemini, tmp_path, capsys):
+    """The console script ends without the interpreter's teardown (`cli.entry`):
+    what it printed and wrote must still be whole, with the fit's exit status."""
+    script = pathlib.Path(sys.executable).with_name("freeflight")
+    if not script.exists():
+        pytest.skip("console script not installed next to this Python")
+    out = tmp_path / "fit.json"
+    done = subprocess.run([str(script), "fit", str(gemini), "--model", "pitch-cubic", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr
+    status, text, _ = run(["fit", gemini, "--model", "pitch-cubic"], capsys)
+    assert status == 0 and done.stdout == text and text.rstrip().endswith("- C1 / C2: -0.9665")
+    assert "iteration" in done.stderr
+    assert json.loads(out.read_text())["converged"] is True
+
+
 def test_columns_renames_the_data_to_the_models_names(gemini, capsys):
     renamed = gemini.parent / "aoa.csv"
     renamed.write_text(gemini.read_text().replace("flight,x,alpha", "flight,x,AoA", 1))

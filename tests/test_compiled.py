@@ -350,13 +350,18 @@ FIT = textwrap.dedent("""
     import freeflight as ff
     from freeflight.cli import main
     code = main(["fit", {path!r}, "--model", "pitch-cubic", "--quiet", "--timings", "--json", {out!r}, "--force"])
-    print(json.dumps({{"code": code, "modules": sorted(m for m in ("pandas", "matplotlib") if m in sys.modules)}}))
+    print(json.dumps({{"code": code, "modules": sorted(m for m in {unwanted!r} if m in sys.modules)}}))
 """)
+
+#: What a one-off fit must not import: the tables and figures, and what the package
+#: loads on first use only (`freeflight._LAZY`).
+UNWANTED = ("pandas", "matplotlib", "freeflight._diagnose", "freeflight._batch", "freeflight._profile",
+            "freeflight._synthesize", "freeflight.extensions")
 
 
 def _fit_process(folder, path, out) -> tuple[dict, str, dict]:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "FREEFLIGHT_CACHE": str(folder)}
-    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out))], env=env,
+    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out), unwanted=UNWANTED)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     timings = next(line for line in done.stderr.splitlines() if "timings (s):" in line)
@@ -367,7 +372,8 @@ def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(t
     """The issue's case: `freeflight fit` in fresh processes. The second call loads
     the solve the first stored (no trace, no compile), and so does the first call on
     a file whose flights have 22 stations (one bucket with 24); the command imports
-    neither pandas nor matplotlib; ``--timings`` says where the time went."""
+    neither pandas nor matplotlib nor the parts of freeflight a fit does not use
+    (`UNWANTED`); ``--timings`` says where the time went."""
     gemini = bundled("gemini.csv")
     first, timings, result = _fit_process(tmp_path / "cache", gemini, tmp_path / "1.json")
     assert first == {"code": 0, "modules": []}
@@ -380,3 +386,17 @@ def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(t
     third, timings, other = _fit_process(tmp_path / "cache", shorter, tmp_path / "3.json")
     assert third["code"] == 0 and " trace " not in timings
     assert other["parameters"] != result["parameters"] and other["status"] == "converged"
+
+
+def test_what_the_package_loads_on_first_use_is_there_when_asked_for():
+    """``import freeflight`` leaves the diagnosis, the batch, the profiles, ... to
+    first use (`freeflight._LAZY`): each name is still an attribute (the object its
+    module defines), listed by ``dir``; an unknown name is an AttributeError."""
+    import importlib
+
+    for name, module in ff._LAZY.items():
+        found = importlib.import_module(module, "freeflight")
+        assert getattr(ff, name) is (found if module == f".{name}" else getattr(found, name)), name
+        assert name in dir(ff)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        ff.nope  # noqa: B018
