@@ -145,7 +145,7 @@ BAD = {
                       dict(model="tricyclic", values={k: v for k, v in TRICYCLIC_VALUES.items() if k != "dbeta0"})),
     "unknown value": (ff.ParameterError, "unknown parameters C9",
                       dict(model="tricyclic", values={**TRICYCLIC_VALUES, "C9": 1.0})),
-    "not a number": (ff.ParameterError, "'A1' is not a number",
+    "not a number": (ff.ParameterError, "value of 'A1': 'fast' is not a number",
                      dict(model="tricyclic", values={**TRICYCLIC_VALUES, "A1": "fast"})),
     "unknown flight": (ff.ParameterError, "no flight 'sim3'",
                        dict(model="tricyclic", values=TRICYCLIC_VALUES, flights=2, per_flight={"sim3": {}})),

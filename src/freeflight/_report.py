@@ -534,24 +534,20 @@ def _fit_figures(folder, fit, length_unit) -> list[str]:
     lines += ["### Residuals", ""]
     _save(figure_residuals(fit, length_unit=length_unit), folder / "residuals.png")
     lines += ["![Residuals against distance](residuals.png)", ""]
-    from ._curves import moment_curves
+    from ._curves import mach_curves, moment_curves
 
-    curves = moment_curves(fit)
-    if curves:
-        lines += ["### Static moment and damping against angle", "",
-                  "Over the range of measured angles, with a band of one standard error propagated from the "
-                  "covariance of the coefficients: " + "; ".join(c.label for c in curves.values()) + ".", ""]
-        _save(figure_moments(fit, curves, length_unit=length_unit), folder / "moments.png")
-        lines += ["![Static moment and damping against angle](moments.png)", ""]
-    from ._curves import mach_curves
-
-    against_mach = mach_curves(fit)
-    if against_mach:
-        lines += ["### Coefficients against Mach number", "",
-                  "Over the Mach numbers the shots flew (from the fitted motion), with a band of one standard "
-                  "error: " + "; ".join(c.label for c in against_mach.values()) + ".", ""]
-        _save(figure_mach(fit, against_mach), folder / "mach.png")
-        lines += ["![Coefficients against Mach number](mach.png)", ""]
+    sections = (  # (title, what the band is, curves, their figure, its file)
+        ("Static moment and damping against angle", "Over the range of measured angles, with a band of one "
+         "standard error propagated from the covariance of the coefficients", moment_curves(fit),
+         lambda curves: figure_moments(fit, curves, length_unit=length_unit), "moments.png"),
+        ("Coefficients against Mach number", "Over the Mach numbers the shots flew (from the fitted motion), with "
+         "a band of one standard error", mach_curves(fit), lambda curves: figure_mach(fit, curves), "mach.png"),
+    )
+    for title, band, curves, figure, file in sections:
+        if curves:
+            lines += [f"### {title}", "", f"{band}: " + "; ".join(c.label for c in curves.values()) + ".", ""]
+            _save(figure(curves), folder / file)
+            lines += [f"![{title}]({file})", ""]
     lines += ["### Convergence", ""]
     if len(fit.sd_history) > 1:
         units = {channel_unit(model, c) for c in model.channel_names}

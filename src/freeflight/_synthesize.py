@@ -23,6 +23,7 @@ from . import models as catalog
 from ._data import Flight, Flights
 from ._errors import DataError, ParameterError, SimulationError
 from ._interpolate import spline_coefficients
+from ._parameters import parameter_value
 from ._simulate import Integrator, simulate
 
 #: The integration of synthetic truth (see `synthesize`'s ``integrator``).
@@ -177,13 +178,9 @@ def _noise(noise, model) -> dict[str, float]:
 
 
 def _number(value, name) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"value of {name!r} is not a number: {value!r}") from None
-    if not np.isfinite(number):
-        raise ParameterError(f"value of {name!r} is not finite: {value!r}")
-    return number
+    """`value` of `name` as a finite float, read as every given value is
+    (`parameter_value`), else `ParameterError`."""
+    return parameter_value(value, f"value of {name!r}")
 
 
 def _per_flight(per_flight, names) -> dict[str, dict]:

@@ -246,17 +246,23 @@ class _Release(Extension):
             return [Candidate(free=held, label=", ".join(held))]
         return [Candidate(free=(c,), label=c) for c in held]
 
+    def describe(self, before, after, target):
+        added = first_added(before, after)
+        text = self.story(after, added[0], added[1]) if added is not None else None
+        return text if text is not None else super().describe(before, after, target)
+
+    def story(self, after, name: str, value: float) -> str | None:
+        """What the freed coefficient `name`, fitted as `value` in `after`, says about
+        the flight; None: the generic text of `Extension.describe`."""
+        return None
+
 
 class NonlinearStatic(_Release):
     name = "nonlinear-static"
     role = "static-cubic"
     description = "free a cubic static-moment term held at 0"
 
-    def describe(self, before, after, target):
-        (name, *_) = added_names(before, after) or ("?",)
-        if name not in after.parameters:
-            return super().describe(before, after, target)
-        value, _ = _estimate(after, name)
+    def story(self, after, name, value):
         linear = after.model.coefficient_with_role("static")
         story = ""
         if linear is not None:
@@ -273,11 +279,7 @@ class NonlinearDamping(_Release):
     role = "damping-cubic"
     description = "free a cubic damping term held at 0"
 
-    def describe(self, before, after, target):
-        (name, *_) = added_names(before, after) or ("?",)
-        if name not in after.parameters:
-            return super().describe(before, after, target)
-        value, _ = _estimate(after, name)
+    def story(self, after, name, value):
         return (f"the damping depends on the amplitude, {_value_text(after, name)}: large angles are damped "
                 f"{'more' if value > 0 else 'less'} than small ones")
 
@@ -287,12 +289,10 @@ class RollAcceleration(_Release):
     role = "roll-acceleration"
     description = "let the roll rate change linearly along the path"
 
-    def describe(self, before, after, target):
-        (name, *_) = added_names(before, after) or ("?",)
+    def story(self, after, name, value):
         rate = after.model.coefficient_with_role("roll-rate")
-        if name not in after.parameters or rate is None:
-            return super().describe(before, after, target)
-        value, _ = _estimate(after, name)
+        if rate is None:
+            return None
         p0 = after.values_of(after.flights.names[0])[rate]
         span = _span(after)
         change = 100 * value * span / p0 if p0 else math.nan
