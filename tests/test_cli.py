@@ -287,6 +287,27 @@ def test_several_files_are_fitted_each_alone_as_its_own_call_would(gemini, tmp_p
     assert json.loads((tmp_path / "fits" / "gemini.json").read_text())["n_observations"] == 96
 
 
+def test_several_files_are_diagnosed_each_alone(gemini, tmp_path, capsys):
+    """``freeflight diagnose A.csv B.csv``: each file diagnosed as its own call would,
+    outputs by `{name}`; a missing output field is refused before any work."""
+    second = tmp_path / "second.csv"
+    shutil.copy(gemini, second)
+    status, _, err = run(["diagnose", gemini, second, "--model", "pitch-cubic", "--json", tmp_path / "d.json"], capsys)
+    assert_one_line_error(status, err, "{name}")
+    status, out, err = run(["diagnose", gemini, second, "--model", "pitch-cubic", "--quiet",
+                            "--json", tmp_path / "{name}.json"], capsys)
+    assert status == 0, err
+    assert out.index(f"# {gemini}\n") < out.index(f"# {second}\n") and out.count("run582") >= 2
+    status, _, err = run(["diagnose", second, "--model", "pitch-cubic", "--quiet", "--json", tmp_path / "alone.json"],
+                         capsys)
+    assert status == 0, err
+    alone, together = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("alone", "second"))
+    assert [f["label"] for f in together["findings"]] == [f["label"] for f in alone["findings"]] == ["C3[run582]"]
+    for name, parameter in alone["final"]["parameters"].items():
+        assert together["final"]["parameters"][name]["value"] == pytest.approx(parameter["value"], rel=1e-12)
+    assert json.loads((tmp_path / "gemini.json").read_text())["findings"][0]["label"] == "C3[run582]"
+
+
 @pytest.mark.parametrize("case", ["no {name}", "stdout", "same name", "second missing"])
 def test_several_files_are_all_checked_before_the_first_fit(case, gemini, tmp_path, capsys):
     other = tmp_path / "other"

@@ -6,7 +6,7 @@ Usage (see ``docs/cli.md``)::
     freeflight fit DATA.csv [DATA.csv ...] --model NAME [--fix NAME=VALUE ...] [--per-flight NAME ...]
                    [--free NAME ...] [--guess NAME=VALUE ...] [--json OUT] [--report DIR]
                    [--force] [--quiet]
-    freeflight diagnose DATA.csv --model NAME [same options]
+    freeflight diagnose DATA.csv [DATA.csv ...] --model NAME [same options]
     freeflight batch DATA.csv --model NAME [--fix NAME=VALUE ...] [--free NAME ...]
                      [--guess NAME=VALUE ...] [--json OUT] [--table OUT.csv] [--force] [--quiet]
     freeflight simulate --model NAME --set NAME=VALUE ... --stations N --length L
@@ -437,12 +437,12 @@ def _validate(model, flights, options) -> None:
                 raise ParameterError(f"--guess {name!r}: {resolved} is fixed")
 
 
-#: Where ``--json`` and ``--report`` of a fit of several files put each file's outputs.
+#: Where ``--json`` and ``--report`` of a fit or diagnosis of several files put each file's outputs.
 NAME_FIELD = "{name}"
 
 
 def _per_file(args) -> list[argparse.Namespace]:
-    """The command of each data file of ``freeflight fit A.csv B.csv ...``: its own
+    """The command of each data file of ``freeflight fit A.csv B.csv ...`` (or ``diagnose``): its own
     ``--json`` and ``--report`` (`NAME_FIELD` replaced by the file's name without its
     suffix; required with several files, as is a distinct name for each file)."""
     import copy
@@ -474,15 +474,12 @@ def _per_file(args) -> list[argparse.Namespace]:
     return jobs
 
 
-def command_fit(args) -> int:
-    """``freeflight fit``: each data file fitted alone, one after another in this
-    process (the import and the compiled solve are paid once). Every file is read
-    and checked, and every output checked, before the first fit; the status is the
-    worst of the files'."""
-    from ._fit import check_options
-
-    check_options(args.solver, args.max_iterations)
-    args.reference_quantities = _reference(args)
+def _each_file(args, one: Callable) -> int:
+    """``one(job, model, flights, options, read seconds) -> status`` for each data
+    file of `args` (`_per_file`), one after another in this process (the import and
+    the compiled programs are paid once). Every file is read and checked, and every
+    output checked, before the first; a file whose work fails is named and the next
+    files go on; the status is the worst of the files'."""
     model = load_model(args.model)
     ready = []
     for job in _per_file(args):
@@ -496,11 +493,20 @@ def command_fit(args) -> int:
         if job.label:
             _print(f"# {job.data}\n")
         try:
-            status = max(status, _fit_file(job, model, flights, options, read))
-        except FreeflightError as error:  # a failure of this file's fit: the next files go on
+            status = max(status, one(job, model, flights, options, read))
+        except FreeflightError as error:  # a failure of this file's work: the next files go on
             print(f"{PROG}: error: {job.data}: {_one_line(error)}", file=sys.stderr)
             status = EXIT_BAD_INPUT
     return status
+
+
+def command_fit(args) -> int:
+    """``freeflight fit``: each data file fitted alone (`_each_file`)."""
+    from ._fit import check_options
+
+    check_options(args.solver, args.max_iterations)
+    args.reference_quantities = _reference(args)
+    return _each_file(args, _fit_file)
 
 
 def _fit_file(args, model, flights, options, read: float) -> int:
@@ -562,13 +568,15 @@ def _diagnosis_status(diagnosis) -> int:
 
 
 def command_diagnose(args) -> int:
-    args.reference_quantities = _reference(args)
-    flights, model = _load_inputs(args)
-    options = _fit_options(args)
-    _validate(model, flights, options)
+    """``freeflight diagnose``: each data file diagnosed alone (`_each_file`)."""
     from ._fit import check_options
 
     check_options("auto", args.max_iterations)
+    args.reference_quantities = _reference(args)
+    return _each_file(args, _diagnose_file)
+
+
+def _diagnose_file(args, model, flights, options, read: float) -> int:
     _announce(args, f"diagnosing {model.name} on {len(flights)} flight(s) from {args.data}")
     diagnosis = _diagnose(args, model, flights, {**options, "max_iterations": args.max_iterations})
     _write_outputs(args, diagnosis, diagnosis.summary(), _coefficient_table(args, diagnosis.final))
@@ -696,7 +704,7 @@ def _add_inputs(parser, several: bool = False) -> None:
     unknowns: fit, diagnose and batch."""
     if several:
         parser.add_argument("data", metavar="DATA.csv", nargs="+",
-                            help="long-format CSV data file(s) (see docs/cli.md); several are fitted one after "
+                            help="long-format CSV data file(s) (see docs/cli.md); several are taken one after "
                             f"another, each alone, in this one process: put {NAME_FIELD} in --json and --report")
     else:
         parser.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
@@ -779,8 +787,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "compiling the solve, solving, outputs) on stderr")
     fit.set_defaults(run=command_fit)
 
-    diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it")
-    _add_fit_arguments(diagnose)
+    diagnose = commands.add_parser("diagnose", help="fit, find what the model gets wrong, extend it (each of "
+                                   "several files)")
+    _add_fit_arguments(diagnose, several=True)
     diagnose.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
                           help="budget of differential corrections of the base fit (default 100)")
     diagnose.set_defaults(run=command_diagnose)
