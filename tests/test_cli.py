@@ -308,6 +308,28 @@ def test_several_files_are_diagnosed_each_alone(gemini, tmp_path, capsys):
     assert json.loads((tmp_path / "gemini.json").read_text())["findings"][0]["label"] == "C3[run582]"
 
 
+def test_several_files_are_batched_each_alone(gemini, tmp_path, capsys):
+    """``freeflight batch A.csv B.csv``: each file's flights fitted, one JSON and one
+    table per file by `{name}`; a table path without it is refused before any work."""
+    second = tmp_path / "second.csv"
+    shutil.copy(gemini, second)
+    status, _, err = run(["batch", gemini, second, "--model", "pitch-cubic", "--table", tmp_path / "t.csv"], capsys)
+    assert_one_line_error(status, err, "--table", "{name}")
+    assert not list(tmp_path.glob("*.json")) and not (tmp_path / "t.csv").exists()
+    status, _, err = run(["batch", gemini, second, "--model", "pitch-cubic", "--table", tmp_path / "{name}.csv"],
+                         capsys)
+    assert_one_line_error(status, err, "input data")  # gemini.csv's table would replace gemini.csv
+    out_folder = tmp_path / "out"
+    out_folder.mkdir()
+    status, out, err = run(["batch", gemini, second, "--model", "pitch-cubic", "--quiet", "--json",
+                            out_folder / "{name}.json", "--table", out_folder / "{name}.csv"], capsys)
+    assert status == 0, err
+    assert out.index(f"# {gemini}\n") < out.index(f"# {second}\n") and out.count("converged: 4 of 4") == 2
+    for name in ("gemini", "second"):
+        assert json.loads((out_folder / f"{name}.json").read_text())["n_converged"] == 4
+        assert len((out_folder / f"{name}.csv").read_text().splitlines()) == 5
+
+
 @pytest.mark.parametrize("case", ["no {name}", "stdout", "same name", "second missing"])
 def test_several_files_are_all_checked_before_the_first_fit(case, gemini, tmp_path, capsys):
     other = tmp_path / "other"

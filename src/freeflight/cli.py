@@ -7,7 +7,7 @@ Usage (see ``docs/cli.md``)::
                    [--free NAME ...] [--guess NAME=VALUE ...] [--json OUT] [--report DIR]
                    [--force] [--quiet]
     freeflight diagnose DATA.csv [DATA.csv ...] --model NAME [same options]
-    freeflight batch DATA.csv --model NAME [--fix NAME=VALUE ...] [--free NAME ...]
+    freeflight batch DATA.csv [DATA.csv ...] --model NAME [--fix NAME=VALUE ...] [--free NAME ...]
                      [--guess NAME=VALUE ...] [--json OUT] [--table OUT.csv] [--force] [--quiet]
     freeflight simulate --model NAME --set NAME=VALUE ... --stations N --length L
                         [--noise SD --seed S] [--flights K] --out data.csv
@@ -437,56 +437,62 @@ def _validate(model, flights, options) -> None:
                 raise ParameterError(f"--guess {name!r}: {resolved} is fixed")
 
 
-#: Where ``--json`` and ``--report`` of a fit or diagnosis of several files put each file's outputs.
+#: Where the outputs (``--json``, ``--report``, ``--table``) of a command on several
+#: data files put each file's.
 NAME_FIELD = "{name}"
+
+#: The output options a command of several files writes per file.
+OUTPUTS = ("json", "report", "table")
 
 
 def _per_file(args) -> list[argparse.Namespace]:
-    """The command of each data file of ``freeflight fit A.csv B.csv ...`` (or ``diagnose``): its own
-    ``--json`` and ``--report`` (`NAME_FIELD` replaced by the file's name without its
-    suffix; required with several files, as is a distinct name for each file)."""
+    """The command of each data file of ``freeflight fit A.csv B.csv ...`` (or
+    ``diagnose``, ``batch``): its own outputs (`OUTPUTS`; `NAME_FIELD` replaced by the
+    file's name without its suffix: required with several files, as is a distinct name
+    for each file)."""
     import copy
 
     paths = list(args.data)
     several = len(paths) > 1
     names = [pathlib.Path(path).stem for path in paths]
+    given = {option: getattr(args, option) for option in OUTPUTS if getattr(args, option, None) is not None}
     if several:
-        for option, value in (("--json", args.json), ("--report", args.report)):
+        for option, value in given.items():
             if value == "-":
-                raise ParameterError(f"{option} -: one data file only; give a path with {NAME_FIELD} "
+                raise ParameterError(f"--{option} -: one data file only; give a path with {NAME_FIELD} "
                                      f"(e.g. fits/{NAME_FIELD}.json) for {len(paths)} files")
-            if value is not None and NAME_FIELD not in value:
-                raise ParameterError(f"{option} {value}: {len(paths)} data files need {NAME_FIELD} in the path, "
-                                     f"replaced by each file's name (e.g. fits/{NAME_FIELD}{'.json' if option == '--json' else ''})")
+            if NAME_FIELD not in value:
+                example = {"json": f"fits/{NAME_FIELD}.json", "table": f"fits/{NAME_FIELD}.csv"}.get(
+                    option, f"fits/{NAME_FIELD}")
+                raise ParameterError(f"--{option} {value}: {len(paths)} data files need {NAME_FIELD} in the path, "
+                                     f"replaced by each file's name (e.g. {example})")
         twice = sorted({n for n in names if names.count(n) > 1})
-        if twice and (args.json is not None or args.report is not None):
+        if twice and given:
             raise ParameterError(f"data files of the same name ({', '.join(twice)}): their outputs would collide")
     jobs = []
     for i, (path, name) in enumerate(zip(paths, names)):
         job = copy.copy(args)
         job.data, job.inputs = path, paths
         job.label, job.first = (path if several else ""), i == 0  # for --timings
-        for option in ("json", "report"):
-            value = getattr(args, option)
-            if value not in (None, "-"):
+        for option, value in given.items():
+            if value != "-":
                 setattr(job, option, value.replace(NAME_FIELD, name))
         jobs.append(job)
     return jobs
 
 
-def _each_file(args, one: Callable) -> int:
-    """``one(job, model, flights, options, read seconds) -> status`` for each data
-    file of `args` (`_per_file`), one after another in this process (the import and
-    the compiled programs are paid once). Every file is read and checked, and every
-    output checked, before the first; a file whose work fails is named and the next
-    files go on; the status is the worst of the files'."""
+def _each_file(args, prepare: Callable, one: Callable) -> int:
+    """Run a command on each data file of `args` (`_per_file`), one after another in
+    this process (the import and the compiled programs are paid once):
+    ``prepare(job, model) -> (flights, options)`` reads and checks a file and its
+    outputs, for every file before the first ``one(job, model, flights, options, read
+    seconds) -> status`` runs. A file whose work fails is named and the next files go
+    on; the status is the worst of the files'."""
     model = load_model(args.model)
     ready = []
     for job in _per_file(args):
         began = time.perf_counter()
-        flights, model = _load_inputs(job, model)
-        options = _fit_options(job)
-        _validate(model, flights, options)
+        flights, options = prepare(job, model)
         ready.append((job, flights, options, time.perf_counter() - began))
     status = EXIT_OK
     for job, flights, options, read in ready:
@@ -500,13 +506,22 @@ def _each_file(args, one: Callable) -> int:
     return status
 
 
+def _fit_inputs(job, model):
+    """The flights and fit options of one file of ``fit`` or ``diagnose``, checked as
+    the fit would check them (`_validate`)."""
+    flights, model = _load_inputs(job, model)
+    options = _fit_options(job)
+    _validate(model, flights, options)
+    return flights, options
+
+
 def command_fit(args) -> int:
     """``freeflight fit``: each data file fitted alone (`_each_file`)."""
     from ._fit import check_options
 
     check_options(args.solver, args.max_iterations)
     args.reference_quantities = _reference(args)
-    return _each_file(args, _fit_file)
+    return _each_file(args, _fit_inputs, _fit_file)
 
 
 def _fit_file(args, model, flights, options, read: float) -> int:
@@ -573,7 +588,7 @@ def command_diagnose(args) -> int:
 
     check_options("auto", args.max_iterations)
     args.reference_quantities = _reference(args)
-    return _each_file(args, _diagnose_file)
+    return _each_file(args, _fit_inputs, _diagnose_file)
 
 
 def _diagnose_file(args, model, flights, options, read: float) -> int:
@@ -584,20 +599,32 @@ def _diagnose_file(args, model, flights, options, read: float) -> int:
 
 
 def command_batch(args) -> int:
-    """Every flight of the file fitted alone (`fit_batch`), with a progress bar."""
-    from ._batch import fit_batch
-    from ._data import read_flights
-    from ._io import check_output, write_text
+    """``freeflight batch``: every flight of each data file fitted alone (`fit_batch`),
+    with a progress bar; several files as `_each_file` takes them."""
+    return _each_file(args, _batch_inputs, _batch_file)
 
-    inputs = [args.data]
-    if args.json is not None:
-        _check_output(args.json, "--json", args, inputs)
-    if args.table is not None:
-        check_output(args.table, label="--table", inputs=inputs, replace=args.force, how="--force")
-    flights = read_flights(args.data, columns=_renames(args.columns))
-    model = load_model(args.model)
-    options = {"fix": _assignments(args.fix, "--fix"), "free": tuple(args.free or ()),
-               "guess": _assignments(args.guess, "--guess") or None, **_noise_options(args)}
+
+def _batch_inputs(job, model):
+    """The flights and `fit_batch` options of one file of ``batch``, after its outputs
+    are checked."""
+    from ._data import read_flights
+    from ._io import check_output
+
+    inputs = _inputs(job)
+    if job.json is not None:
+        _check_output(job.json, "--json", job, inputs)
+    if job.table is not None:
+        check_output(job.table, label="--table", inputs=inputs, replace=job.force, how="--force")
+    options = {"fix": _assignments(job.fix, "--fix"), "free": tuple(job.free or ()),
+               "guess": _assignments(job.guess, "--guess") or None, **_noise_options(job)}
+    return read_flights(job.data, columns=_renames(job.columns)), options
+
+
+def _batch_file(args, model, flights, options, read: float) -> int:
+    from ._batch import fit_batch
+    from ._io import write_text
+
+    inputs = _inputs(args)
     _announce(args, f"fitting {model.name} to each of {len(flights)} flight(s) from {args.data}")
     bar = None if args.quiet else ProgressBar(sys.stderr)
     try:
@@ -794,8 +821,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="budget of differential corrections of the base fit (default 100)")
     diagnose.set_defaults(run=command_diagnose)
 
-    batch = commands.add_parser("batch", help="fit every flight of a file alone (fit_batch), many at once")
-    _add_inputs(batch)
+    batch = commands.add_parser("batch", help="fit every flight of a file alone (fit_batch), many at once (each of "
+                                "several files)")
+    _add_inputs(batch, several=True)
     batch.add_argument("--max-iterations", type=_positive_int, default=100, metavar="N",
                        help="budget of differential corrections per flight (default 100)")
     batch.add_argument("--json", metavar="OUT", help="write the result as JSON (docs/json.md, batch); - for stdout")
