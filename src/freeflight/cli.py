@@ -732,7 +732,7 @@ def _add_inputs(parser, several: bool = False) -> None:
     if several:
         parser.add_argument("data", metavar="DATA.csv", nargs="+",
                             help="long-format CSV data file(s) (see docs/cli.md); several are taken one after "
-                            f"another, each alone, in this one process: put {NAME_FIELD} in --json and --report")
+                            f"another, each alone, in this one process: put {NAME_FIELD} in the output paths")
     else:
         parser.add_argument("data", metavar="DATA.csv", help="long-format CSV data file (see docs/cli.md)")
     parser.add_argument("--model", required=True, metavar="NAME",
