@@ -916,10 +916,11 @@ def entry() -> NoReturn:
       pending effects are done and stdout and stderr are flushed): every output is
       written and closed by then, and the teardown (a last collection over the
       same objects, the backends' destructors) took ~0.15-0.25 s."""
+    import jax  # imported already, with freeflight
+
     gc.freeze()
     status = main()
-    if "jax" in sys.modules:
-        sys.modules["jax"].effects_barrier()
+    jax.effects_barrier()
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
