@@ -389,7 +389,8 @@ def residual_models(r, mask, basis, order):
     with each channel's AR model in its standard deviation and reflection
     coefficients (stationary by construction) and Sigma^-1/2 the exact AR
     prediction-error filter along each flight's measured stations. One small
-    optimisation per fit (scipy's L-BFGS-B, from Yule-Walker)."""
+    optimisation per fit (scipy's L-BFGS-B with the analytic gradient, `_restricted`,
+    from Yule-Walker)."""
     batch = r.shape[:-3]
     out = [_reml(r[index], mask[index], basis[index], order[index]) for index in np.ndindex(*batch)]
     width = max(a[0].shape[0] for a in out)
@@ -409,20 +410,106 @@ def _reflected(kappa):
     return phi, innovation
 
 
-def _whitened(x, phi, innovation, sigma):
-    """``(Sigma^-1/2 x, log|Sigma|)`` for ``x`` ``(L, m)`` consecutive values of a
-    stationary AR series (the exact prediction-error decomposition)."""
+def _reflected_derivatives(kappa, phi):
+    """The derivatives of `_reflected`'s predictor ``phi`` by each reflection
+    coefficient: ``(p, p + 1, p + 1)``, the m-th by ``kappa[m]``."""
+    p = len(kappa)
+    dphi = np.zeros((p, p + 1, p + 1))
+    for k in range(1, p + 1):
+        dphi[:, k, 1:k] = dphi[:, k - 1, 1:k] - kappa[k - 1] * dphi[:, k - 1, k - 1:0:-1]
+        dphi[k - 1, k, 1:k] -= phi[k - 1, k - 1:0:-1]
+        dphi[k - 1, k, k] = 1.0
+    return dphi
+
+
+def _predicted(x, phi):
+    """The exact AR prediction of each of ``x`` ``(n, m)`` (consecutive values of a
+    stationary series) from the values before it: ``sum_j phi[q, j] x[t - j]``,
+    ``q = min(t, p)`` (`_reflected`'s ``phi`` ``(p + 1, p + 1)``)."""
     p, n = phi.shape[0] - 1, x.shape[0]
-    out, logdet = np.empty_like(x), 0.0
-    for t in range(min(p, n)):
-        predicted = phi[t, 1:t + 1] @ x[t - 1::-1][:t] if t else 0.0
-        out[t] = (x[t] - predicted) / (sigma * np.sqrt(innovation[t]))
-        logdet += 2 * np.log(sigma) + np.log(innovation[t])
-    if n > p:
-        predicted = sum(phi[p, j] * x[p - j: n - j] for j in range(1, p + 1)) if p else 0.0
-        out[p:] = (x[p:] - predicted) / (sigma * np.sqrt(innovation[p]))
-        logdet += (n - p) * (2 * np.log(sigma) + np.log(innovation[p]))
-    return out, logdet
+    out = np.zeros_like(x)
+    for t in range(1, min(p, n)):
+        out[t] = phi[t, 1:t + 1] @ x[t - 1::-1][:t]
+    for j in range(1, p + 1 if n > p else 0):
+        out[p:] += phi[p, j] * x[p - j: n - j]
+    return out
+
+
+def _restricted(theta, data, channels, order, gradient: bool = False):
+    """-2 log restricted likelihood (`residual_models`, up to a constant) of the AR
+    models `theta` (per channel of `order`: log standard deviation, then arctanh of
+    its reflection coefficients) for the series `data` (each ``(n, 1 + k)``: one
+    flight's residuals in one of `channels` at its measured stations, then the
+    columns' span there); with `gradient`, ``(value, gradient)``.
+
+    Sigma^-1/2 is the exact AR prediction-error filter, so ``log|Sigma|`` is the sum
+    of the log prediction variances, and the whitened series W = [Q~, r~] give
+    ``log|Q~^T Q~| + r~^T (I - P) r~`` from one Cholesky of their Gram. The gradient
+    is the chain rule through both: with ``A = Q~^T Q~``, ``beta = A^-1 Q~^T r~`` and
+    ``e = r~ - Q~ beta``, the derivative by W is ``[2 Q~ A^-1 - 2 e beta^T, 2 e]``,
+    and each unknown moves W through the filter's scale and predictor (the
+    Levinson-Durbin recursion differentiated, `_reflected_derivatives`)."""
+    models, first = [], []
+    for c, p in enumerate(order):
+        i = sum(1 + int(o) for o in order[:c])
+        kappa = np.tanh(theta[i + 1: i + 1 + int(p)])
+        models.append((float(np.exp(np.clip(theta[i], -700, 700))), kappa, *_reflected(kappa)))
+        first.append(i)
+    parts, scales, logdet = [], [], 0.0
+    for c, x in zip(channels, data):
+        sigma, kappa, phi, innovation = models[c]
+        q = np.minimum(np.arange(x.shape[0]), len(kappa))
+        scale = sigma * np.sqrt(innovation[q])  # each value's prediction standard deviation
+        parts.append((x - _predicted(x, phi)) / scale[:, None])
+        scales.append((q, scale))
+        logdet += np.sum(2 * np.log(sigma) + np.log(innovation[q]))
+    w = np.concatenate(parts)
+    w = np.concatenate([w[:, 1:], w[:, :1]], axis=1)  # the columns' span, then the residuals
+    gram = w.T @ w  # one Cholesky of the Gram: twice as fast as a QR of w here
+    diagonal = np.diagonal(gram)
+    ridge = np.where(diagonal > 0, 1e-13 * diagonal, 1.0)  # inert (zero) columns
+    ridge[-1] = 1e-13 * diagonal[-1] + 1e-300
+    lower = np.linalg.cholesky(gram + np.diag(ridge))
+    triangle = np.diagonal(lower)
+    kept = diagonal[:-1] > 0
+    # log|Q^T Sigma^-1 Q| and r^T P r (the residuals' part the columns leave: the last pivot)
+    value = logdet + 2 * np.sum(np.log(triangle[:-1][kept])) + triangle[-1] ** 2
+    if not gradient:
+        return value
+    from scipy.linalg import cho_solve, solve_triangular
+
+    k = w.shape[1] - 1
+    beta = solve_triangular(lower[:k, :k], lower[k, :k], lower=True, trans="T")
+    e = w[:, k] - w[:, :k] @ beta
+    by_w = np.concatenate([2 * e[:, None], 2 * w[:, :k] @ cho_solve((lower[:k, :k], True), np.eye(k))
+                           - 2 * np.outer(e, beta)], axis=1)  # in the order of data's columns
+    # Per channel, what the gradient needs of its series, by the predictor's order q:
+    # the filtered values' products with their derivative (n_q), the count of values
+    # (count_q) and the derivative's products with the values predicted from (m_qj).
+    sums = [(np.zeros(len(kappa) + 1), np.zeros(len(kappa) + 1), np.zeros((len(kappa) + 1,) * 2))
+            for _, kappa, *_ in models]
+    row = 0
+    for c, x, w_c, (q, scale) in zip(channels, data, parts, scales):
+        n, p = x.shape[0], len(models[c][1])
+        g = by_w[row: row + n]
+        row += n
+        products, count, lagged = sums[c]
+        np.add.at(products, q, np.sum(g * w_c, axis=1))
+        np.add.at(count, q, 1.0)
+        h = g / scale[:, None]
+        for t in range(1, min(p, n)):
+            lagged[t, 1:t + 1] += x[t - 1::-1][:t] @ h[t]
+        for j in range(1, p + 1 if n > p else 0):
+            lagged[p, j] += np.sum(h[p:] * x[p - j: n - j])
+    out = np.zeros(len(theta))
+    for (sigma, kappa, phi, _), (products, count, lagged), i in zip(models, sums, first):
+        p = len(kappa)
+        out[i] = 2 * np.sum(count) - np.sum(products)
+        if p:  # d log innovation[q] / d theta_m = -2 kappa_m for q >= m
+            dlog = -2 * kappa[:, None] * (np.arange(p + 1)[None, :] >= np.arange(1, p + 1)[:, None])
+            dphi = _reflected_derivatives(kappa, phi) * (1 - kappa**2)[:, None, None]
+            out[i + 1: i + 1 + p] = dlog @ count - 0.5 * dlog @ products - np.einsum("mqj,qj->m", dphi, lagged)
+    return value, out
 
 
 def _reml(r, mask, basis, order):
@@ -437,6 +524,7 @@ def _reml(r, mask, basis, order):
     if not series:  # nothing measured (a flight that was not fitted)
         return np.zeros((1, n_channels)), np.zeros(0), np.zeros((0, 0))
     data = [np.concatenate([r[f, idx, c][:, None], basis[f, idx, c, :]], axis=1) for f, c, idx in series]
+    channels = [c for _, c, _ in series]
     start = []
     for c in range(n_channels):
         values = r[..., c][mask[..., c]]
@@ -445,38 +533,15 @@ def _reml(r, mask, basis, order):
             gamma = np.array([_lagged_sum(r[..., c:c + 1], k)[0] for k in range(order[c] + 1)])
             phi, _ = _levinson(gamma[:, None], int(order[c]))
             start += list(np.arctanh(np.clip([phi[k, k, 0] for k in range(1, order[c] + 1)], -0.99, 0.99)))
+    order = [int(o) for o in order]
 
-    def unpack(theta):
-        models, i = [], 0
-        for c in range(n_channels):
-            models.append((float(np.exp(np.clip(theta[i], -700, 700))), np.tanh(theta[i + 1: i + 1 + order[c]])))
-            i += 1 + int(order[c])
-        return models
-
-    def objective(theta):
-        models = unpack(theta)
-        filters = [_reflected(kappa) for _, kappa in models]
-        parts, logdet = [], 0.0
-        for (f, c, _), x in zip(series, data):
-            w, contribution = _whitened(x, *filters[c], models[c][0])
-            parts.append(w)
-            logdet += contribution
-        w = np.concatenate(parts)
-        w = np.concatenate([w[:, 1:], w[:, :1]], axis=1)  # the columns' span, then the residuals
-        gram = w.T @ w  # one Cholesky of the Gram: twice as fast as a QR of w here
-        diagonal = np.diagonal(gram)
-        ridge = np.where(diagonal > 0, 1e-13 * diagonal, 1.0)  # inert (zero) columns
-        ridge[-1] = 1e-13 * diagonal[-1] + 1e-300
-        gram = gram + np.diag(ridge)
-        triangle = np.diagonal(np.linalg.cholesky(gram))
-        kept = diagonal[:-1] > 0
-        # log|Q^T Sigma^-1 Q| and r^T P r (the residuals' part the columns leave: the last pivot)
-        return logdet + 2 * np.sum(np.log(triangle[:-1][kept])) + triangle[-1] ** 2
+    def objective(theta, gradient=False):
+        return _restricted(theta, data, channels, order, gradient)
 
     start = np.clip(np.nan_to_num(np.array(start)), -700, 700)
     with np.errstate(all="ignore"):
         try:
-            solution = minimize(objective, start, method="L-BFGS-B").x
+            solution = minimize(objective, start, args=(True,), jac=True, method="L-BFGS-B").x
         except (ArithmeticError, ValueError, np.linalg.LinAlgError):
             solution = start
     eta = solution if np.all(np.isfinite(solution)) else start
@@ -485,16 +550,19 @@ def _reml(r, mask, basis, order):
 
 def _estimate_covariance(objective, eta) -> np.ndarray:
     """The covariance of REML estimates ``eta``: twice the inverse Hessian of
-    `objective` (-2 log restricted likelihood), by central differences (a
-    pseudo-inverse where it is singular; zeros where it cannot be formed)."""
+    `objective` (-2 log restricted likelihood; ``objective(eta, True)`` gives its
+    gradient too), by central differences of the gradient (a pseudo-inverse where
+    it is singular; zeros where it cannot be formed)."""
     k, step = len(eta), 1e-4
     hessian = np.zeros((k, k))
     with np.errstate(all="ignore"):
-        for i in range(k):
-            for j in range(i, k):
-                e_i, e_j = np.eye(k)[i] * step, np.eye(k)[j] * step
-                hessian[i, j] = hessian[j, i] = (objective(eta + e_i + e_j) - objective(eta + e_i - e_j)
-                                                 - objective(eta - e_i + e_j) + objective(eta - e_i - e_j)) / (4 * step**2)
+        try:
+            for i in range(k):
+                e_i = np.eye(k)[i] * step
+                hessian[i] = (objective(eta + e_i, True)[1] - objective(eta - e_i, True)[1]) / (2 * step)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            return np.zeros((k, k))
+    hessian = 0.5 * (hessian + hessian.T)
     if not np.all(np.isfinite(hessian)):
         return np.zeros((k, k))
     return 2 * np.linalg.pinv(hessian)
