@@ -89,8 +89,9 @@ def test_a_poor_guess_loses_to_the_data_based_start(result):
         warnings.simplefilter("ignore")
         alone = ff.fit("pitch-cubic", flights, guess=POOR_GUESS, restart=False)
     assert alone.converged and alone.start == "guess" and alone.sd > 5  # the confident wrong answer
-    with pytest.warns(ff.StartWarning, match="worse fit"):
+    with pytest.warns(ff.StartWarning, match="worse fit") as caught:
         both = ff.fit("pitch-cubic", flights, guess=POOR_GUESS)
+    assert {w.filename for w in caught if w.category is ff.StartWarning} == {__file__}  # the caller's line
     assert both.converged and both.start == "data"
     assert both.sd == pytest.approx(result.sd, rel=1e-6)
     assert "lost to the fit from the data-based start" in both.summary()

@@ -185,8 +185,9 @@ def test_an_absurd_flight_fails_alone_in_a_batch(kind, alone, capfd):
     in ``info["refused"]`` and a warning; the other flights fit as they do without
     it (the whole batch once raised LinAlgError)."""
     flights, reference = alone
-    with pytest.warns(FreeflightWarning, match="absurd"):
+    with pytest.warns(FreeflightWarning, match="absurd") as caught:
         batch = ff.fit_batch("pitch-cubic", [*flights[:4], _absurd(kind), *flights[4:]], shared_steps=False)
+    assert {w.filename for w in caught if "absurd" in str(w.message)} == {__file__}  # the caller's line
     record = batch["absurd"]
     assert record.status == "refused" and not record.converged
     assert all(math.isnan(v) for v in record.values.values())

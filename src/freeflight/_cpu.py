@@ -1,6 +1,6 @@
 """How freeflight uses the CPU: cores as JAX devices (`fit_batch` spreads its queues
-over them), one BLAS thread while a batch runs, and XLA's CPU scheduler kept from
-spreading small operations over threads.
+over them), one BLAS thread while a fit, a batch or a diagnosis runs, and XLA's CPU
+scheduler kept from spreading small operations over threads.
 
 The programs of the differential corrections are loops of many small operations
 (an integration step of a few flights is microseconds of arithmetic). XLA's CPU
@@ -21,7 +21,7 @@ import functools
 import os
 
 import jax
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from ._errors import FreeflightError
 
@@ -71,19 +71,31 @@ def use_cpu_cores(count: int | None = None) -> int:
     return count
 
 
-def one_blas_thread(function):
-    """Run `function` with one BLAS/LAPACK thread (`threadpoolctl`).
+def one_blas_thread():
+    """A context in which BLAS and LAPACK run on one thread (`threadpoolctl`): `fit`,
+    `fit_batch` and `diagnose` do their work in it (inside their own bodies, so
+    that their warnings still point at the caller's line).
 
-    The LAPACK calls of `fit_batch` are small (one 24 x 6 SVD per flight and step
-    inside the compiled solve, which jaxlib hands to SciPy's OpenBLAS; QR solves of
-    the starting values in NumPy), too small to gain from threads, yet OpenBLAS
-    keeps its idle threads spinning: on the 2-core benchmark machine one process
-    kept both cores busy (1.77 cores of CPU time) for the work of one, and two
-    devices gained 1.1x. With one thread: 1.0 cores, and two devices 1.4-1.5x.
+    Their LAPACK calls are small (a 96 x 12 SVD per step inside the compiled solve,
+    which jaxlib hands to SciPy's OpenBLAS; the statistics' SVDs and Cholesky
+    factors, the residual model's L-BFGS-B in NumPy and SciPy), too small to gain
+    from threads, yet OpenBLAS keeps its idle threads spinning. Measured on the
+    2-core benchmark machine: in `fit_batch` one process kept both cores busy (1.77
+    cores of CPU time) for the work of one, and two devices gained 1.1x; with one
+    thread: 1.0 cores, and two devices 1.4-1.5x. A warm `fit` of the four Gemini
+    flights took 38 ms against 44 ms (one flight: 28 against 35 ms), their
+    `diagnose` 0.20 s against 0.22 s (medians of 21, alternating in one process);
+    with the other core busy, the residual model's L-BFGS-B spent 0.2 s in
+    OpenBLAS's threads where it needs 1 ms.
     """
-    @functools.wraps(function)
-    def wrapped(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
-            return function(*args, **kwargs)
+    return _blas().limit(limits=1, user_api="blas")
 
-    return wrapped
+
+@functools.lru_cache(maxsize=1)
+def _blas():
+    """The BLAS libraries' thread pools, found once (``threadpool_limits`` looks for
+    them at every call, ~1.3 ms): SciPy's, which jaxlib's LAPACK calls use, loaded
+    first."""
+    import scipy.linalg  # noqa: F401  (loads SciPy's OpenBLAS, as every fit's solve does)
+
+    return ThreadpoolController()

@@ -29,6 +29,7 @@ from . import _corrections
 from . import _noise
 from . import _policy as policy
 from ._compiled import PHASES, spent, timing
+from ._cpu import one_blas_thread
 from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
 from ._result import FitResult, IterationRecord, make_result, residuals_in_units
@@ -106,7 +107,7 @@ def fit(
     from . import models
 
     began = time.perf_counter()
-    with timing() as times:
+    with timing() as times, one_blas_thread():  # one BLAS thread: freeflight._cpu
         with spent("read"):
             problem = Problem.build(models.get(model), flights, fix=fix, per_flight=per_flight, free=free,
                                     integrator=integrator, noise=noise, interpolation=interpolation)

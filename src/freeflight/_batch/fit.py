@@ -65,7 +65,6 @@ def _slots(n: int, chunk: int) -> int:
     return max(1, min(chunk, 1 << max(int(n - 1).bit_length(), 0)))
 
 
-@one_blas_thread
 def fit_batch(
     model,
     flights,
@@ -139,100 +138,103 @@ def fit_batch(
     """
     from .. import models
 
-    began = time.perf_counter()
-    model = models.get(model)
-    flights = for_model(model, flights)
-    names = flights.names
-    n = len(flights)
-    if solver not in policy.SOLVERS:
-        raise ParameterError(f"unknown solver {solver!r} for fit_batch; use one of {', '.join(policy.SOLVERS)}")
-    policy.check_iterations(max_iterations)
-    plan = _plan(model, n, fix, free, integrator, interpolation)
-    _check_flights(plan, flights)
-    noise = _noise.resolve(noise, model, flights, len(plan.free_bases))
-    if noise.relax:
-        for flight in flights:
-            _noise.check_per_channel(model, [flight], len(plan.free_bases))
-    refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}
-    if refused:
-        shown = "; ".join(list(refused.values())[:3]) + (f"; ... ({len(refused)} in all)" if len(refused) > 3 else "")
-        warnings.warn(f"fit_batch: {len(refused)} flight(s) not fitted (status refused): {shown}",
-                      FreeflightWarning, stacklevel=3)
-    guess_table = _guess_table(guess, plan, names)
-    devices = tuple(devices or jax.devices())
-    if jax.process_count() > 1:  # each process fits its own flights on its own devices
-        devices = tuple(d for d in devices if d.process_index == jax.process_index()) or devices
-    chunk = max(1, int(chunk_size or DEFAULT_CHUNK.get(devices[0].platform, DEFAULT_CHUNK_ACCELERATOR)))
-    n_stations = max(f.n_stations for f in flights)
-    n_knots = max([len(f.profile(p)[0]) for f in flights for p in model.profiles] or [2])
-    stacked = _stacked(plan, flights, n_stations, n_knots)
-    stacked = dataclasses.replace(stacked, weight=noise.weights(model, flights, np.shape(stacked.measured)))
-    stations = [stacked.x[i].tobytes() for i in range(n)]
-    active = [i for i in range(n) if i not in refused]  # a refused flight joins no queue, shares no steps
-    groups = dict(zip(active, _groups([stations[i] for i in active], SHARED_AT_LEAST) if shared_steps is not False
-                      else [b""] * len(active)))
-    starts = _Starts(plan, flights, guess_table)
-    outcomes: dict[int, object] = {i: _refused_outcome(i, stacked, len(plan.free_bases), int(max_iterations))
-                                   for i in refused}
-    modes, calls, shared_of = [], [], {}
-    progressed = [len(refused)]
-    if progress is not None:
-        progress(len(refused), n)
-    for key in sorted(set(groups.values()), key=lambda k: (k == b"", k)):
-        rows = [i for i in active if groups[i] == key]
-        shared = key != b"" or (shared_steps is not False and len({stations[i] for i in rows}) == 1)
-        shared_of[key] = shared
-        modes.append("shared-steps" if shared else "per-flight")
-        slots = _slots(-(-len(rows) // len(devices)), chunk)
-        window = max(1, int(WINDOW * slots))
-        queue = rows
-        for attempt in policy.attempts(solver):
-            corrections = _corrections.Corrections(Evaluation(model, plan.integrator.program, shared_steps=shared), attempt,
-                                                   slots=slots, window=window, max_steps=int(max_iterations))
+    with one_blas_thread():  # freeflight._cpu
+        began = time.perf_counter()
+        model = models.get(model)
+        flights = for_model(model, flights)
+        names = flights.names
+        n = len(flights)
+        if solver not in policy.SOLVERS:
+            raise ParameterError(f"unknown solver {solver!r} for fit_batch; use one of {', '.join(policy.SOLVERS)}")
+        policy.check_iterations(max_iterations)
+        plan = _plan(model, n, fix, free, integrator, interpolation)
+        _check_flights(plan, flights)
+        noise = _noise.resolve(noise, model, flights, len(plan.free_bases))
+        if noise.relax:
+            for flight in flights:
+                _noise.check_per_channel(model, [flight], len(plan.free_bases))
+        refused = {i: why for i, why in enumerate(magnitude_problem(model, f) for f in flights) if why}
+        if refused:
+            shown = "; ".join(list(refused.values())[:3])
+            shown += f"; ... ({len(refused)} in all)" if len(refused) > 3 else ""
+            warnings.warn(f"fit_batch: {len(refused)} flight(s) not fitted (status refused): {shown}",
+                          FreeflightWarning, stacklevel=2)
+        guess_table = _guess_table(guess, plan, names)
+        devices = tuple(devices or jax.devices())
+        if jax.process_count() > 1:  # each process fits its own flights on its own devices
+            devices = tuple(d for d in devices if d.process_index == jax.process_index()) or devices
+        chunk = max(1, int(chunk_size or DEFAULT_CHUNK.get(devices[0].platform, DEFAULT_CHUNK_ACCELERATOR)))
+        n_stations = max(f.n_stations for f in flights)
+        n_knots = max([len(f.profile(p)[0]) for f in flights for p in model.profiles] or [2])
+        stacked = _stacked(plan, flights, n_stations, n_knots)
+        stacked = dataclasses.replace(stacked, weight=noise.weights(model, flights, np.shape(stacked.measured)))
+        stations = [stacked.x[i].tobytes() for i in range(n)]
+        active = [i for i in range(n) if i not in refused]  # a refused flight joins no queue, shares no steps
+        groups = dict(zip(active, _groups([stations[i] for i in active], SHARED_AT_LEAST) if shared_steps is not False
+                          else [b""] * len(active)))
+        starts = _Starts(plan, flights, guess_table)
+        outcomes: dict[int, object] = {i: _refused_outcome(i, stacked, len(plan.free_bases), int(max_iterations))
+                                       for i in refused}
+        modes, calls, shared_of = [], [], {}
+        progressed = [len(refused)]
+        if progress is not None:
+            progress(len(refused), n)
+        for key in sorted(set(groups.values()), key=lambda k: (k == b"", k)):
+            rows = [i for i in active if groups[i] == key]
+            shared = key != b"" or (shared_steps is not False and len({stations[i] for i in rows}) == 1)
+            shared_of[key] = shared
+            modes.append("shared-steps" if shared else "per-flight")
+            slots = _slots(-(-len(rows) // len(devices)), chunk)
+            window = max(1, int(WINDOW * slots))
+            queue = rows
+            for attempt in policy.attempts(solver):
+                evaluation = Evaluation(model, plan.integrator.program, shared_steps=shared)
+                corrections = _corrections.Corrections(evaluation, attempt, slots=slots, window=window,
+                                                       max_steps=int(max_iterations))
 
-            def follow_up(ids, outcome):
-                """A rescue (the single fit's data-based start) for each flight whose
-                vectorised or guessed start did not converge, and for each guessed
-                flight (a guess is a candidate, as in `fit`), queued behind the rest."""
-                if not rescue:
-                    return None
-                return starts.rescues([i for i, status in zip(ids, outcome.status)
-                                       if status != _corrections.CONVERGED or starts.is_guessed(i)])
+                def follow_up(ids, outcome):
+                    """A rescue (the single fit's data-based start) for each flight whose
+                    vectorised or guessed start did not converge, and for each guessed
+                    flight (a guess is a candidate, as in `fit`), queued behind the rest."""
+                    if not rescue:
+                        return None
+                    return starts.rescues([i for i, status in zip(ids, outcome.status)
+                                           if status != _corrections.CONVERGED or starts.is_guessed(i)])
 
-            def report(done, total, base=progressed[0]):
-                if progress is not None:
-                    progress(min(base + done, n), max(n, base + total))
+                def report(done, total, base=progressed[0]):
+                    if progress is not None:
+                        progress(min(base + done, n), max(n, base + total))
 
-            results = _corrections.run(corrections, queue, lambda ids: _members(plan, stacked, *starts.of(ids)),
-                                       devices=devices if devices != tuple(jax.devices()[:1]) else None,
-                                       follow_up=follow_up, progress=report, calls=calls)
-            for ident, outcome in sorted(results.items()):
-                flight = starts.flight_of(ident)
-                if ident != flight and not _rescue_is_better(outcome, outcomes.get(flight), stacked, flight):
-                    continue  # a rescue replaces the first fit only if it converges, to a better minimum
-                if ident != flight:
-                    starts.rescued.add(flight)
-                outcomes[flight] = outcome
-            queue = [i for i in rows if outcomes[i].status != _corrections.CONVERGED]
-            if not queue:
-                break
-            starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
-        progressed[0] += len(rows)
-    queue = _Queue(model, plan, starts, groups, shared_of, devices, chunk, solver, int(max_iterations), calls)
-    sigma = np.array([[noise.sigma.get(c, 1.0) for c in model.channel_names]] * n)
-    if noise.relax:
-        stacked, sigma = _relax(queue, stacked, outcomes)
-    tightened = 0
-    if check_integration:
-        levels = sigma if noise.kind != "common" else np.array([[_sd(stacked, outcomes[i], i, len(plan.free_bases))]
-                                                                   * len(model.channel_names) for i in range(n)])
-        stacked, tightened = _check_integration(queue, stacked, outcomes, levels)
-        if tightened:
-            warnings.warn(f"fit_batch: the integration at rtol {plan.integrator.rtol:g} moved the fitted channels of "
-                          f"{tightened} flight(s) by more than {policy.INTEGRATION_SHARE:g} of their noise; they were "
-                          "refitted at tighter tolerances (info['tightened'])", FreeflightWarning, stacklevel=3)
-    return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
-                   solver, starts, len(calls), refused, noise, sigma, tightened)
+                results = _corrections.run(corrections, queue, lambda ids: _members(plan, stacked, *starts.of(ids)),
+                                           devices=devices if devices != tuple(jax.devices()[:1]) else None,
+                                           follow_up=follow_up, progress=report, calls=calls)
+                for ident, outcome in sorted(results.items()):
+                    flight = starts.flight_of(ident)
+                    if ident != flight and not _rescue_is_better(outcome, outcomes.get(flight), stacked, flight):
+                        continue  # a rescue replaces the first fit only if it converges, to a better minimum
+                    if ident != flight:
+                        starts.rescued.add(flight)
+                    outcomes[flight] = outcome
+                queue = [i for i in rows if outcomes[i].status != _corrections.CONVERGED]
+                if not queue:
+                    break
+                starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
+            progressed[0] += len(rows)
+        queue = _Queue(model, plan, starts, groups, shared_of, devices, chunk, solver, int(max_iterations), calls)
+        sigma = np.array([[noise.sigma.get(c, 1.0) for c in model.channel_names]] * n)
+        if noise.relax:
+            stacked, sigma = _relax(queue, stacked, outcomes)
+        tightened = 0
+        if check_integration:
+            levels = sigma if noise.kind != "common" else np.array([[_sd(stacked, outcomes[i], i, len(plan.free_bases))]
+                                                                       * len(model.channel_names) for i in range(n)])
+            stacked, tightened = _check_integration(queue, stacked, outcomes, levels)
+            if tightened:
+                warnings.warn(f"fit_batch: the integration at rtol {plan.integrator.rtol:g} moved the fitted channels "
+                              f"of {tightened} flight(s) by more than {policy.INTEGRATION_SHARE:g} of their noise; they "
+                              "were refitted at tighter tolerances (info['tightened'])", FreeflightWarning, stacklevel=2)
+        return _result(model, names, plan, stacked, outcomes, time.perf_counter() - began, modes, devices, chunk,
+                       solver, starts, len(calls), refused, noise, sigma, tightened)
 
 
 def _sd(stacked, outcome, i, p) -> float:

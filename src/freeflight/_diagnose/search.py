@@ -49,6 +49,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from .._cpu import one_blas_thread
 from .._data import for_model
 from .._errors import FreeflightError, ParameterError
 from .._parameters import split_name
@@ -175,60 +176,62 @@ def diagnose(
                    if e != library.name)
     # The term library runs with the default extensions, or when "term" is named.
     library_on = terms is not None and (extensions is None or library.name in extensions)
-    # The base fit is `fit`'s own: the same start, solvers and policy.
-    base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
-               integrator=integrator, noise=noise, interpolation=interpolation,
-               **({} if max_iterations is None else {"max_iterations": max_iterations}))
-    problem = base.problem
-    spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free), problem.noise.fixed(problem.noise.sigma),
-                problem.interpolation)
-    integrator = problem.integrator
-    # One padded width for every refit of the diagnosis: room for two more unknowns.
-    width = padded_size(len(problem.free) + 2)
-    base_refit = Refit(base, base.residual_vector, np.asarray(base.jacobian))
-    _report(progress, 1, 1, f"fit of {model.name}")
-    checks = residual_checks(base, alpha)
-    usable = tuple(e for e in chosen if _applies(e, problem))
-    folds = _Folds.of(problem)
-    notes = []
-    if folds is None:
-        notes.append(f"data too short for held-out validation (fewer than {HOLDOUT_MIN_STATIONS} measured "
-                     "stations in some flight and channel): candidates were judged by the in-sample rule only")
-    if not base.converged:
-        notes.append(f"the fit of the given model did not converge ({base.status}): no extension is accepted "
-                     "from an unconverged fit; improve the starting values")
+    with one_blas_thread():  # freeflight._cpu
+        # The base fit is `fit`'s own: the same start, solvers and policy.
+        base = fit(model, flights, fix=dict(fix or {}), per_flight=tuple(per_flight), free=tuple(free), guess=guess,
+                   integrator=integrator, noise=noise, interpolation=interpolation,
+                   **({} if max_iterations is None else {"max_iterations": max_iterations}))
+        problem = base.problem
+        spec = Spec(model, dict(fix or {}), tuple(per_flight), tuple(free), problem.noise.fixed(problem.noise.sigma),
+                    problem.interpolation)
+        integrator = problem.integrator
+        # One padded width for every refit of the diagnosis: room for two more unknowns.
+        width = padded_size(len(problem.free) + 2)
+        base_refit = Refit(base, base.residual_vector, np.asarray(base.jacobian))
+        _report(progress, 1, 1, f"fit of {model.name}")
+        checks = residual_checks(base, alpha)
+        usable = tuple(e for e in chosen if _applies(e, problem))
+        folds = _Folds.of(problem)
+        notes = []
+        if folds is None:
+            notes.append(f"data too short for held-out validation (fewer than {HOLDOUT_MIN_STATIONS} measured "
+                         "stations in some flight and channel): candidates were judged by the in-sample rule only")
+        if not base.converged:
+            notes.append(f"the fit of the given model did not converge ({base.status}): no extension is accepted "
+                         "from an unconverged fit; improve the starting values")
 
-    current_spec, current = spec, base_refit
-    current_checks = checks  # the residual checks of `current` (None: not made yet)
-    rounds, findings = [], []
-    for round_index in range(1, max_rounds + 1):
-        if not current.ok:
-            break
-        # Where the current fit's checks flag structure, or its residuals are colored
-        # (smooth model error looks like colored noise to the checks), the term
-        # library's best terms (score test) compete with the registered candidates.
-        if current_checks is None:
-            current_checks = residual_checks(current.result, alpha)
-        structured = any(c.flagged for c in current_checks) or any(o > 0 for o, _ in current.result.residual_model.values())
-        proposals, screened = [], 0
-        if library_on and structured:
-            found, screened = screen(current_spec, current.result, flights, integrator, terms)
-            proposals = [(library, c) for _, c in found]
-        tried = _round(usable, current_spec, current, flights, integrator, folds, alpha, progress, round_index,
-                       notes, width, checks, extra=proposals, screened=screened if proposals else 0)
-        if not tried:
-            break
-        rounds.append(tuple(finding for finding, _, _ in tried))
-        accepted = [(f, s, r) for f, s, r in tried if f.accepted]
-        if not accepted:
-            break
-        finding, current_spec, current = accepted[0]
-        current_checks = None
-        findings.append(finding)
-    remaining = adequacy(current.result, alpha, current_checks) if current.ok else ()
-    return Diagnosis(base=base, final=current.result, findings=tuple(findings), candidates=tuple(rounds),
-                     checks=checks, rule=rule_text(alpha), alpha=alpha, notes=tuple(dict.fromkeys(notes)),
-                     remaining=remaining)
+        current_spec, current = spec, base_refit
+        current_checks = checks  # the residual checks of `current` (None: not made yet)
+        rounds, findings = [], []
+        for round_index in range(1, max_rounds + 1):
+            if not current.ok:
+                break
+            # Where the current fit's checks flag structure, or its residuals are colored
+            # (smooth model error looks like colored noise to the checks), the term
+            # library's best terms (score test) compete with the registered candidates.
+            if current_checks is None:
+                current_checks = residual_checks(current.result, alpha)
+            structured = (any(c.flagged for c in current_checks)
+                          or any(o > 0 for o, _ in current.result.residual_model.values()))
+            proposals, screened = [], 0
+            if library_on and structured:
+                found, screened = screen(current_spec, current.result, flights, integrator, terms)
+                proposals = [(library, c) for _, c in found]
+            tried = _round(usable, current_spec, current, flights, integrator, folds, alpha, progress, round_index,
+                           notes, width, checks, extra=proposals, screened=screened if proposals else 0)
+            if not tried:
+                break
+            rounds.append(tuple(finding for finding, _, _ in tried))
+            accepted = [(f, s, r) for f, s, r in tried if f.accepted]
+            if not accepted:
+                break
+            finding, current_spec, current = accepted[0]
+            current_checks = None
+            findings.append(finding)
+        remaining = adequacy(current.result, alpha, current_checks) if current.ok else ()
+        return Diagnosis(base=base, final=current.result, findings=tuple(findings), candidates=tuple(rounds),
+                         checks=checks, rule=rule_text(alpha), alpha=alpha, notes=tuple(dict.fromkeys(notes)),
+                         remaining=remaining)
 
 
 def _report(progress, done, total, label):
