@@ -191,6 +191,8 @@ def main(argv=None):
                                            ("cache, second process", cache)):
                     runs[label].append(fresh_process(csv, folder_used, call))
             for label, measured in runs.items():
+                if not measured:  # --fresh-rounds 0
+                    continue
                 measured = sorted(measured, key=lambda m: m["total_s"])
                 fresh.append({"process": label, **measured[len(measured) // 2],
                               "total_min_s": measured[0]["total_s"], "total_max_s": measured[-1]["total_s"],
@@ -200,9 +202,10 @@ def main(argv=None):
                "C1", "C2", "C3", "C4"]
     print(C.table(rows, columns, "B1: one flight, Eq. 2"))
     print()
-    print(C.table(fresh, ["call", "process", "import_s", "first_fit_s", "total_s", "total_min_s", "total_max_s"],
-                  f"B1: fresh process, import + compile + first fit (default starting values), median of "
-                  f"{args.fresh_rounds}"))
+    if fresh:
+            print(C.table(fresh, ["call", "process", "import_s", "first_fit_s", "total_s", "total_min_s", "total_max_s"],
+                      f"B1: fresh process, import + compile + first fit (default starting values), median of "
+                      f"{args.fresh_rounds}"))
     path = C.write("b1_single_flight", {"rows": rows, "fresh_process": fresh, "exact_minimum_6": exact6,
                                        "exact_minimum_4": exact4, "starts": starts, "truth": truth,
                                        "repeats": args.repeats, "slow_repeats": slow_repeats})
