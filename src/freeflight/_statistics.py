@@ -483,9 +483,10 @@ def _restricted(theta, data, channels, order, gradient: bool = False):
     e = w[:, k] - w[:, :k] @ beta
     by_w = np.concatenate([2 * e[:, None], 2 * w[:, :k] @ cho_solve((lower[:k, :k], True), np.eye(k))
                            - 2 * np.outer(e, beta)], axis=1)  # in the order of data's columns
-    # Per channel, what the gradient needs of its series, by the predictor's order q:
-    # the filtered values' products with their derivative (n_q), the count of values
-    # (count_q) and the derivative's products with the values predicted from (m_qj).
+    # Per channel, what the gradient needs of its series, summed by the predictor's
+    # order q = min(t, p) of each value t: `products[q]`, the whitened values times
+    # their derivative by W; `count[q]`, the values; `lagged[q, j]`, that derivative
+    # over the value's prediction sd times the value j stations before.
     sums = [(np.zeros(len(kappa) + 1), np.zeros(len(kappa) + 1), np.zeros((len(kappa) + 1,) * 2))
             for _, kappa, *_ in models]
     row = 0
