@@ -449,12 +449,10 @@ def _restricted(theta, data, channels, order, gradient: bool = False):
     ``e = r~ - Q~ beta``, the derivative by W is ``[2 Q~ A^-1 - 2 e beta^T, 2 e]``,
     and each unknown moves W through the filter's scale and predictor (the
     Levinson-Durbin recursion differentiated, `_reflected_derivatives`)."""
-    models, first = [], []
-    for c, p in enumerate(order):
-        i = sum(1 + int(o) for o in order[:c])
-        kappa = np.tanh(theta[i + 1: i + 1 + int(p)])
+    models, first = [], np.cumsum([0] + [1 + p for p in order[:-1]])  # each channel's first unknown
+    for i, p in zip(first, order):
+        kappa = np.tanh(theta[i + 1: i + 1 + p])
         models.append((float(np.exp(np.clip(theta[i], -700, 700))), kappa, *_reflected(kappa)))
-        first.append(i)
     parts, scales, logdet = [], [], 0.0
     for c, x in zip(channels, data):
         sigma, kappa, phi, innovation = models[c]
@@ -503,7 +501,7 @@ def _restricted(theta, data, channels, order, gradient: bool = False):
         for j in range(1, p + 1 if n > p else 0):
             lagged[p, j] += np.sum(h[p:] * x[p - j: n - j])
     out = np.zeros(len(theta))
-    for (sigma, kappa, phi, _), (products, count, lagged), i in zip(models, sums, first):
+    for (_, kappa, phi, _), (products, count, lagged), i in zip(models, sums, first):
         p = len(kappa)
         out[i] = 2 * np.sum(count) - np.sum(products)
         if p:  # d log innovation[q] / d theta_m = -2 kappa_m for q >= m
