@@ -117,7 +117,9 @@ def worker(n: int, chunk: int | None, seed: int, part: int = 0, parts: int = 1, 
     flights, truth = C.monte_carlo(n, seed=seed, campaign=campaign)
     flights, truth = flights[part::parts], truth[part::parts]
     devices = len(jax.devices())
-    per_call = (chunk or ff._batch.DEFAULT_CHUNK.get(jax.devices()[0].platform, ff._batch.DEFAULT_CHUNK_ACCELERATOR))
+    from freeflight._batch import DEFAULT_CHUNK, DEFAULT_CHUNK_ACCELERATOR  # not imported by `import freeflight`
+
+    per_call = chunk or DEFAULT_CHUNK.get(jax.devices()[0].platform, DEFAULT_CHUNK_ACCELERATOR)
     warm = min(len(flights), per_call * devices)
     began = time.perf_counter()
     ff.fit_batch("pitch-cubic", flights[:warm], chunk_size=chunk)  # compiles the chunk shape
