@@ -273,6 +273,51 @@ def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):
     assert "store" not in times and not list(tmp_path.iterdir())
 
 
+class _Lowered:
+    """A stand-in for a lowered program whose XLA knows no compile option."""
+
+    def __init__(self, error="INVALID_ARGUMENT: No such compile option: 'xla_cpu_use_fusion_emitters'"):
+        self.error, self.calls = error, []
+
+    def compile(self, compiler_options=None):
+        self.calls.append(compiler_options)
+        if compiler_options:
+            raise RuntimeError(self.error)
+        return "compiled"
+
+
+def test_programs_compile_with_the_cpu_options_and_with_xla_defaults_where_it_lacks_them(monkeypatch):
+    from freeflight import _cpu
+
+    monkeypatch.setattr(_cpu, "_options_known", True)
+    lowered = _Lowered()
+    assert _cpu.compile_program(lowered, "cpu") == "compiled"
+    assert lowered.calls == [_cpu.CPU_COMPILE_OPTIONS, None]
+    assert _cpu.compile_program(lowered, "cpu") == "compiled"  # not asked again
+    assert lowered.calls[2:] == [None]
+    monkeypatch.setattr(_cpu, "_options_known", True)
+    gpu = _Lowered()
+    _cpu.compile_program(gpu, "gpu")
+    assert gpu.calls == [None]  # CPU options only on the CPU
+    with pytest.raises(RuntimeError, match="out of memory"):  # any other failure is the program's
+        _cpu.compile_program(_Lowered("RESOURCE_EXHAUSTED: out of memory"), "cpu")
+
+
+def test_a_program_compiled_with_the_cpu_options_computes_what_xla_defaults_compute(folder):
+    from freeflight import _cpu
+
+    lowered = jax.jit(_solve).lower(*ARGS)
+    np.testing.assert_allclose(np.asarray(_cpu.compile_program(lowered, "cpu")(*ARGS)),
+                               np.asarray(lowered.compile()(*ARGS)), rtol=1e-14, atol=1e-15)
+    calls = []
+    compile_program = _cpu.compile_program
+    with pytest.MonkeyPatch.context() as patch:  # a program of freeflight's compiles through it
+        patch.setattr(_cpu, "compile_program", lambda lowered, platform: calls.append(platform)
+                      or compile_program(lowered, platform))
+        _run(_program(folder))
+    assert calls == [jax.default_backend()]
+
+
 PROCESS = textwrap.dedent("""
     import json, sys
     import numpy as np

@@ -48,6 +48,7 @@ import jax
 import numpy as np
 from jax.experimental import serialize_executable
 
+from . import _cpu as cpu
 from ._cache import checks_as_nan, folder as cache_folder
 
 #: Distributions whose code traces into freeflight's programs.
@@ -351,6 +352,7 @@ class Program:
         # its file: then it is compiled once more under a second name, since an
         # executable from JAX's cache cannot be stored.
         tag = hashlib.sha256(environment().encode()).hexdigest()[:10]
+        platform = device.platform if device is not None else jax.default_backend()
         for again in ("", "_again")[: 2 if folder is not None else 1]:
             flat = self._flat(treedef)
             flat.__name__ = flat.__qualname__ = f"{self.name.replace('-', '_')}{again}_{tag}"
@@ -366,14 +368,14 @@ class Program:
                 _write(folder / f"{key}.key", program.encode())
                 return compiled
             with spent("compile"):
-                compiled, from_cache = _compile(lowered)
+                compiled, from_cache = _compile(lowered, platform)
             if not from_cache:
                 with spent("store"):
                     if _store(folder / f"{program}.bin", compiled, text):
                         _write(folder / f"{key}.key", program.encode())
                 return compiled
         with spent("compile"):
-            return lowered.compile()
+            return cpu.compile_program(lowered, platform)
 
 
 def _folder(device) -> pathlib.Path | None:
@@ -410,12 +412,13 @@ def _count_hit(event: str, **_) -> None:
 jax.monitoring.register_event_listener(_count_hit)
 
 
-def _compile(lowered):
-    """``(lowered.compile(), whether it came from JAX's persistent cache)``: an
-    executable loaded from that cache serialises without its code (it loads, then
-    fails with "Function ... not found"), so only fresh ones are stored."""
+def _compile(lowered, platform: str):
+    """``(lowered.compile(), whether it came from JAX's persistent cache)``
+    (`freeflight._cpu.compile_program`): an executable loaded from that cache serialises
+    without its code (it loads, then fails with "Function ... not found"), so only
+    fresh ones are stored."""
     before = getattr(_HITS, "count", 0)
-    compiled = lowered.compile()
+    compiled = cpu.compile_program(lowered, platform)
     return compiled, getattr(_HITS, "count", 0) > before
 
 

@@ -1,6 +1,7 @@
 """How freeflight uses the CPU: cores as JAX devices (`fit_batch` spreads its queues
-over them), one BLAS thread while a fit, a batch or a diagnosis runs, and XLA's CPU
-scheduler kept from spreading small operations over threads.
+over them), one BLAS thread while a fit, a batch or a diagnosis runs, XLA's CPU
+scheduler kept from spreading small operations over threads, and its programs
+compiled by XLA's classic fusion emitters (`compile_program`).
 
 The programs of the differential corrections are loops of many small operations
 (an integration step of a few flights is microseconds of arithmetic). XLA's CPU
@@ -37,6 +38,38 @@ def quiet_scheduler() -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {SCHEDULER_FLAG}=false".strip()
     return True
+
+
+#: XLA's compile options for freeflight's programs on the CPU (`compile_program`).
+CPU_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_options_known = True  # False once this XLA has said it has no such option
+
+
+def compile_program(lowered, platform: str):
+    """``lowered.compile()``, on the CPU with `CPU_COMPILE_OPTIONS`.
+
+    XLA's newer (MLIR) fusion emitters, its CPU default since 2025, take ~1.7x the
+    time of its classic emitters to compile the differential corrections' programs
+    (hundreds of small fusions in a loop), and the programs run no faster. Measured
+    on the 2-core benchmark machine, alternating fresh processes: the four Gemini
+    flights' fit compiled in 1.6 s against 2.6-3.0 s and its first call took 3.2-3.3
+    s against 4.2-4.3 s, the warm fit took 24-26 ms either way; `fit_batch` of 2,000
+    heterogeneous B3 flights warmed up in 6.8-7.4 s against 9.3-9.5 s and fitted
+    485-525 flights/s against 497-498. A per-program option (not ``XLA_FLAGS``) so
+    that the user's own JAX programs compile as JAX compiles them, and an XLA that
+    no longer knows the option compiles with its defaults instead of failing.
+    ``FREEFLIGHT_XLA_EMITTERS=keep`` keeps XLA's defaults.
+    """
+    global _options_known
+    if platform != "cpu" or not _options_known or os.environ.get("FREEFLIGHT_XLA_EMITTERS", "") == "keep":
+        return lowered.compile()
+    try:
+        return lowered.compile(compiler_options=CPU_COMPILE_OPTIONS)
+    except Exception as error:  # jaxlib's JaxRuntimeError: "No such compile option"
+        if "compile option" not in str(error):
+            raise
+        _options_known = False
+        return lowered.compile()
 
 
 def use_cpu_cores(count: int | None = None) -> int:
