@@ -8,6 +8,8 @@ run's first process to compile a program stores it in one folder
 at its end); the others load it. ``import freeflight`` turns the cache on in that
 folder, as it does for a user in ``~/.cache/freeflight/jax`` (`freeflight._cache`).
 
+The programs are compiled by XLA's cheapest CPU compiler settings (`TEST_XLA_FLAGS`).
+
 Each file's programs are released at its end (`freeflight.release_programs`): a
 pytest-xdist worker runs half the suite and meets more distinct programs than a
 user's session, and JAX's in-memory caches (of `simulate`, `jacobian`) are bounded
@@ -21,6 +23,22 @@ import shutil
 import tempfile
 
 _OWN = "FREEFLIGHT_TEST_CACHE_OWNER"
+
+#: XLA's CPU compiler at its cheapest for the suite (in ``XLA_FLAGS``, which the
+#: pytest-xdist workers, the CLI tests' processes and the notebook kernels inherit;
+#: ``FREEFLIGHT_TEST_XLA=default`` leaves XLA's defaults). The suite compiles ~1,800
+#: programs and runs most of them a few times, so compiling is most of its time:
+#: LLVM unoptimised (-O0), and XLA's classic fusion emitters for every program (as
+#: freeflight's own programs use anyway: `freeflight._cpu.compile_program`). Measured
+#: on the 2-core machine: XLA's compilation 436 s of the workers' time against ~2x
+#: that, the suite 8-10 min against 17-18 min. The programs compute the same to
+#: rounding, far inside the tests' tolerances; they run up to 2x slower, which the
+#: benchmarks (XLA's defaults) measure, not the tests.
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+
+if os.environ.get("FREEFLIGHT_TEST_XLA") != "default":  # before JAX starts; a no-op in the workers
+    _given = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = " ".join([_given] + [f for f in TEST_XLA_FLAGS if f.split("=")[0] not in _given]).strip()
 
 if "PYTEST_XDIST_WORKER" not in os.environ and not os.environ.get("FREEFLIGHT_CACHE"):
     os.environ["FREEFLIGHT_CACHE"] = tempfile.mkdtemp(prefix="freeflight-test-cache-")
