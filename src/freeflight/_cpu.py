@@ -48,16 +48,18 @@ _options_known = True  # False once this XLA has said it has no such option
 def compile_program(lowered, platform: str):
     """``lowered.compile()``, on the CPU with `CPU_COMPILE_OPTIONS`.
 
-    XLA's newer (MLIR) fusion emitters, its CPU default since 2025, take ~1.7x the
+    XLA's newer (MLIR) fusion emitters, its CPU default since 2025, take ~1.5x the
     time of its classic emitters to compile the differential corrections' programs
     (hundreds of small fusions in a loop), and the programs run no faster. Measured
-    on the 2-core benchmark machine, alternating fresh processes: the four Gemini
-    flights' fit compiled in 1.6 s against 2.6-3.0 s and its first call took 3.2-3.3
-    s against 4.2-4.3 s, the warm fit took 24-26 ms either way; `fit_batch` of 2,000
-    heterogeneous B3 flights warmed up in 6.8-7.4 s against 9.3-9.5 s and fitted
-    485-525 flights/s against 497-498. A per-program option (not ``XLA_FLAGS``) so
-    that the user's own JAX programs compile as JAX compiles them, and an XLA that
-    no longer knows the option compiles with its defaults instead of failing.
+    on the 2-core benchmark machine, three alternating fresh processes each
+    (``FREEFLIGHT_XLA_EMITTERS=keep`` for the default): the four Gemini flights'
+    first fit compiled in 2.1-2.2 s against 3.3-3.4 s and took 4.0-4.1 s against
+    5.2-5.4 s; a warm fit took 30-31 ms either way; `fit_batch` of 2,000
+    heterogeneous B3 flights warmed up in 8.4-8.7 s against 10.9-11.0 s and fitted
+    432-459 flights/s against 442-448, to the same solutions. A per-program option
+    (not ``XLA_FLAGS``), so that the user's own JAX programs compile as JAX compiles
+    them, and an XLA that no longer knows the option compiles with its defaults
+    instead of failing.
     ``FREEFLIGHT_XLA_EMITTERS=keep`` keeps XLA's defaults.
     """
     global _options_known
