@@ -30,10 +30,12 @@ _OWN = "FREEFLIGHT_TEST_CACHE_OWNER"
 #: programs and runs most of them a few times, so compiling is most of its time:
 #: LLVM unoptimised (-O0), and XLA's classic fusion emitters for every program (as
 #: freeflight's own programs use anyway: `freeflight._cpu.compile_program`). Measured
-#: on the 2-core machine: XLA's compilation 436 s of the workers' time against ~2x
-#: that, the suite 8-10 min against 17-18 min. The programs compute the same to
-#: rounding, far inside the tests' tolerances; they run up to 2x slower, which the
-#: benchmarks (XLA's defaults) measure, not the tests.
+#: on the 2-core machine, back to back on 2026-12-24: the suite took 9:29 against
+#: 11:15 with the classic emitters at LLVM's default -O2 (16.9 against 20.5 minutes
+#: of CPU), and 17:39 on the tree before, with XLA's defaults throughout, an hour
+#: earlier. The programs compute the same to rounding, far inside the tests'
+#: tolerances; they run up to 2x slower, which the benchmarks (at -O2, as users run)
+#: measure, not the tests.
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 
 if os.environ.get("FREEFLIGHT_TEST_XLA") != "default":  # before JAX starts; a no-op in the workers
