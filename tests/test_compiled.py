@@ -57,13 +57,16 @@ def test_the_identity_of_a_solve_is_the_same_in_another_process():
     assert done.stdout.strip().splitlines()[-1] == here
 
 
-def test_programs_compiled_under_other_xla_flags_are_not_shared(monkeypatch):
-    """XLA's flags change the compiled code (optimisation level, scheduler, devices):
-    a program stored under one set is not loaded under another."""
+@pytest.mark.parametrize("variable, value", [("XLA_FLAGS", "--xla_backend_optimization_level=1"),
+                                             ("FREEFLIGHT_XLA_EMITTERS", "keep")])
+def test_programs_compiled_under_other_xla_flags_are_not_shared(monkeypatch, variable, value):
+    """XLA's flags and freeflight's compile options change the compiled code
+    (optimisation level, emitters, scheduler, devices): a program stored under one
+    set is not loaded under another."""
     here = _compiled.environment()
     try:
         _compiled.environment.cache_clear()
-        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1")
+        monkeypatch.setenv(variable, f"{os.environ.get(variable, '')} {value}".strip())
         assert _compiled.environment() != here
     finally:
         monkeypatch.undo()
