@@ -75,8 +75,8 @@ def environment() -> str:
     """What every stored program depends on beyond its own objects: freeflight's
     source files, the libraries' versions, Python's, the devices, the processor,
     XLA's flags (``XLA_FLAGS``) and freeflight's compile options
-    (``FREEFLIGHT_XLA_EMITTERS``: both change how a program is compiled) and JAX's
-    precision."""
+    (`freeflight._cpu.compile_options`: both change how a program is compiled) and
+    JAX's precision."""
     digest = hashlib.sha256()
     for path in sorted(_PACKAGE.rglob("*.py")):
         digest.update(str(path.relative_to(_PACKAGE)).encode() + b"\0" + path.read_bytes())
@@ -90,7 +90,7 @@ def environment() -> str:
     return "|".join([digest.hexdigest()[:20], *versions, f"python={sys.version_info[:3]}",
                      f"{device.platform}:{getattr(device, 'device_kind', '')}:{len(jax.devices())}", _processor(),
                      f"xla={' '.join(sorted(os.environ.get('XLA_FLAGS', '').split()))}",
-                     f"emitters={os.environ.get('FREEFLIGHT_XLA_EMITTERS', '')}",
+                     f"options={sorted(cpu.compile_options(device.platform).items())}",
                      f"x64={jax.config.jax_enable_x64}"])
 
 

@@ -45,6 +45,16 @@ CPU_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _options_known = True  # False once this XLA has said it has no such option
 
 
+def compile_options(platform: str) -> dict:
+    """The compile options of freeflight's programs on `platform`: `CPU_COMPILE_OPTIONS`
+    on the CPU; none on other platforms, with ``FREEFLIGHT_XLA_EMITTERS=keep`` (XLA's
+    defaults), or once this XLA has refused them. A stored program's identity names
+    them (`freeflight._compiled.environment`)."""
+    if platform != "cpu" or not _options_known or os.environ.get("FREEFLIGHT_XLA_EMITTERS", "") == "keep":
+        return {}
+    return CPU_COMPILE_OPTIONS
+
+
 def compile_program(lowered, platform: str):
     """``lowered.compile()``, on the CPU with `CPU_COMPILE_OPTIONS`.
 
@@ -60,13 +70,13 @@ def compile_program(lowered, platform: str):
     (not ``XLA_FLAGS``), so that the user's own JAX programs compile as JAX compiles
     them, and an XLA that no longer knows the option compiles with its defaults
     instead of failing.
-    ``FREEFLIGHT_XLA_EMITTERS=keep`` keeps XLA's defaults.
     """
     global _options_known
-    if platform != "cpu" or not _options_known or os.environ.get("FREEFLIGHT_XLA_EMITTERS", "") == "keep":
+    options = compile_options(platform)
+    if not options:
         return lowered.compile()
     try:
-        return lowered.compile(compiler_options=CPU_COMPILE_OPTIONS)
+        return lowered.compile(compiler_options=options)
     except Exception as error:  # jaxlib's JaxRuntimeError: "No such compile option"
         if "compile option" not in str(error):
             raise
