@@ -170,6 +170,88 @@ def test_the_solve_ranks_start_candidates_itself_with_one_trace_of_the_integrati
     assert ranked.values == chosen.values
 
 
+def _state_parts(corrections, member, objective):
+    """optimistix's initial state for `member` made from `objective`: the static
+    part's leaves as text (its linearisation's jaxpr among them) and the dynamic
+    part's structure and shapes."""
+    import jax
+    import equinox as eqx
+
+    from freeflight import _corrections
+
+    m, p = member.data.mask.size, member.candidates.shape[-1]
+    shapes = ((m,), _corrections._jacobian_shape(corrections, member.data.mask.shape, p))
+    structs = (jax.ShapeDtypeStruct(shapes[0], float), jax.ShapeDtypeStruct(shapes[1], float))
+    frame = _evaluate_frame(member, p)
+    state = corrections.optimistix.init(objective(shapes), np.zeros(p), frame, {}, structs[0], structs, frozenset())
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    return ([str(leaf) for leaf in jax.tree.leaves(static)], jax.tree.structure(dynamic),
+            [np.shape(leaf) for leaf in jax.tree.leaves(dynamic)])
+
+
+def _evaluate_frame(member, p):
+    from freeflight._evaluate import Frame
+
+    return Frame(np.zeros(p), np.ones(p), member)
+
+
+@pytest.mark.parametrize("solver", ["levenberg-marquardt", "damped-gauss-newton", "gauss-newton"])
+@pytest.mark.parametrize("by_blocks", [False, True], ids=["dense", "blocks"])
+def test_the_solver_state_made_without_the_integration_is_the_objectives(solver, by_blocks):
+    """The corrections make optimistix's initial state from `ShapedObjective`
+    (zeros, no integration traced): its step applies the state's jaxpr of the
+    linearisation to the Jacobian it evaluates, so that jaxpr, and the state's
+    shapes, must be those the objective itself gives, dense and by blocks."""
+    import dataclasses
+
+    from freeflight import _corrections, _fit
+    from freeflight._evaluate import Objective, ShapedObjective
+
+    flights = gemini_flights(seed=0)
+    if by_blocks:  # a joint fit of enough flights to go by blocks
+        flights = ff.Flights([dataclasses.replace(f, name=f"{f.name}-{i}") for i in range(2) for f in flights])
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), flights)
+    assert (problem.blocks is not None) == by_blocks
+    corrections = _fit.corrections(problem, solver, 20)
+    member = problem.member(problem.start_candidates())
+    shaped = _state_parts(corrections, member, lambda shapes: ShapedObjective(corrections.evaluation, shapes))
+    real = _state_parts(corrections, member, lambda shapes: Objective(corrections.evaluation))
+    assert shaped == real
+    assert any("dot_general" in leaf for leaf in shaped[0])  # the linearisation's jaxpr is among them
+
+
+def test_a_program_of_many_slots_traces_the_integration_once(monkeypatch):
+    """The idle slots and a window of a 4-slot program (a batch, a diagnosis round)
+    run the forward-mode integration's Python once, for the slots: optimistix's
+    `init` costs none (`ShapedObjective`), nor the unbatched function that JAX
+    traces at every call of the evaluation's `custom_vmap` (`evaluator(...,
+    batched=True)`); a second trace, for one member, cost ~1.2-2 s per program.
+    That function, called unbatched, gives NaNs shaped as the evaluation's output."""
+    import equinox as eqx
+    import jax
+
+    from freeflight import _corrections, _evaluate, _fit
+
+    unique = ff.Integrator(max_steps=4099)  # nothing traced with it yet
+    problem = ff.Problem.build(ff.models.get("pitch-cubic"), gemini_flights(seed=1), integrator=unique)
+    corrections = _fit.corrections(problem, "levenberg-marquardt", 5, slots=4)
+    window = _corrections.stack([problem.member(problem.start_candidates())] * 4)
+    traced = []
+    original = _evaluate.solve_flight
+    monkeypatch.setattr(_evaluate, "solve_flight", lambda *args: (traced.append(1), original(*args))[1])
+    slots = eqx.filter_make_jaxpr(lambda w: _corrections._idle_slots(corrections, w))(window)
+    assert traced == []
+    eqx.filter_make_jaxpr(lambda *a: _corrections._run_window(corrections, *a))(
+        _corrections._idle_slots(corrections, window), window, np.arange(4), np.asarray(4), np.asarray(True))
+    assert len(traced) == 1 and slots is not None
+    member = jax.tree.map(lambda a: a[0], window)
+    arguments = (member.candidates[0], member.fixed, member.coefficient_slots, member.initial_slots, member.data)
+    placeholder = _evaluate.evaluator(corrections.evaluation, batched=True)(*arguments)
+    real = jax.eval_shape(_evaluate.evaluator(corrections.evaluation), *arguments)
+    assert [(a.shape, a.dtype) for a in placeholder] == [(a.shape, a.dtype) for a in real]
+    assert all(np.isnan(a).all() for a in placeholder)
+
+
 def test_the_compiled_solve_holds_one_copy_of_the_integration():
     """Candidates, corrections and the final evaluation are all the solver's own
     steps (one evaluation site in the loop): each copy of the forward-mode

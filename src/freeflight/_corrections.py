@@ -47,7 +47,7 @@ import optimistix as optx
 
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
-from ._evaluate import Evaluation, Frame, Member, Objective, local_values
+from ._evaluate import Evaluation, Frame, Member, Objective, ShapedObjective, local_values
 from ._compiled import Program
 
 #: Phases of a slot.
@@ -179,11 +179,16 @@ def _where(condition, new, old):
 
 
 def _fresh(corrections: Corrections, member: Member):
-    """optimistix's initial state (dynamic part, static part) for one member at u = 0."""
-    objective = Objective(corrections.evaluation)
+    """optimistix's initial state (dynamic part, static part) for one member at u = 0.
+
+    A Gauss-Newton solver's state is made from `ShapedObjective`, which traces no
+    integration (any other solver's from the objective itself)."""
     m, (p,), dtype = member.data.mask.size, member.candidates.shape[-1:], member.candidates.dtype
-    f_struct = jax.ShapeDtypeStruct((m,), dtype)
-    aux_struct = (f_struct, jax.ShapeDtypeStruct(_jacobian_shape(corrections, member.data.mask.shape, p), dtype))
+    shapes = ((m,), _jacobian_shape(corrections, member.data.mask.shape, p))
+    f_struct = jax.ShapeDtypeStruct(shapes[0], dtype)
+    aux_struct = (f_struct, jax.ShapeDtypeStruct(shapes[1], dtype))
+    objective = (ShapedObjective(corrections.evaluation, shapes)
+                 if isinstance(corrections.optimistix, optx.AbstractGaussNewton) else Objective(corrections.evaluation))
     frame = Frame(jnp.zeros(p, dtype), jnp.ones(p, dtype), member)
     state = corrections.optimistix.init(objective, jnp.zeros(p, dtype), frame, {}, f_struct, aux_struct, frozenset())
     return eqx.partition(state, eqx.is_array)
@@ -221,7 +226,7 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     """One pass for one slot: a step, then what its phase makes of it. Returns the
     slot, its output record and whether its member finished (the record is that
     member's outcome then)."""
-    objective, solver = Objective(corrections.evaluation), corrections.optimistix
+    objective, solver = Objective(corrections.evaluation, batched=corrections.slots > 1), corrections.optimistix
     member = slot.member
     rank, solve = slot.phase == RANK, slot.phase == SOLVE
     candidate = member.candidates[jnp.minimum(slot.k, member.candidates.shape[0] - 1)]

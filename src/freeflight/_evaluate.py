@@ -320,15 +320,28 @@ def _members(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_sl
 
 
 @functools.lru_cache(maxsize=None)
-def evaluator(evaluation: Evaluation):
+def evaluator(evaluation: Evaluation, batched: bool = False):
     """``f(theta, fixed, coefficient_slots, initial_slots, data) -> (r, J)`` of one
     member (`J` with respect to theta), with a `custom_vmap` rule that evaluates a
     batch of members as one batch of flights (`_members`; one member is a batch of
-    one, so that both share a trace)."""
+    one, so that both share a trace).
 
-    @custom_vmap
-    def evaluate(*member):
+    `batched`: for callers that always `vmap` it over several members (the
+    corrections of many slots). JAX traces a `custom_vmap`'s own function at every
+    call, also under `vmap` where only the rule runs; this one's is then a
+    placeholder of NaNs (`_placeholder`) that traces nothing, so a program of many
+    slots traces the integration once, for the slots, not also for one member
+    (measured on the 2-core machine: 1.2 s of the 3.6 s of tracing a batch's
+    program). Called without `vmap`, it gives NaNs, never numbers. (For one slot the
+    function and the rule trace the same batch of one, and the placeholder made
+    that trace 0.4 s slower in the rule.)"""
+
+    def one(*member):
+        if batched:
+            return _placeholder(evaluation, *member)
         return jax.tree.map(lambda a: a[0], _members(evaluation, *(jax.tree.map(lambda a: a[None], member))))
+
+    evaluate = custom_vmap(one)
 
     @evaluate.def_vmap
     def _batched(axis_size, in_batched, *member):
@@ -338,6 +351,15 @@ def evaluator(evaluation: Evaluation):
         return _members(evaluation, *jax.tree.map(batched, member, tuple(in_batched))), (True, True)
 
     return evaluate
+
+
+def _placeholder(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_slots, data: FlightArrays):
+    """NaNs shaped as one member's ``(r, J)`` (`_placed`: ``(F S C,)``, and ``(F S C, p)``
+    or in flight blocks ``(F, S C, K)``)."""
+    f, s, c = data.mask.shape
+    k = coefficient_slots.shape[1] + initial_slots.shape[1]
+    shape = (f, s * c, k) if evaluation.local else (f * s * c, theta.shape[0])
+    return jnp.full((f * s * c,), jnp.nan, theta.dtype), jnp.full(shape, jnp.nan, theta.dtype)
 
 
 # -- the objective of the corrections ---------------------------------------------------------
@@ -351,17 +373,17 @@ class Frame(eqx.Module):
     member: Member
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _scaled(evaluation: Evaluation, u, frame: Frame):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _scaled(evaluation: Evaluation, batched: bool, u, frame: Frame):
     """``(r, dr/du)`` at u; the Jacobian is an output (for the solver's `aux`), not
-    differentiated."""
-    return _scaled_evaluation(evaluation, u, frame)
+    differentiated. `batched`: as `evaluator`'s."""
+    return _scaled_evaluation(evaluation, batched, u, frame)
 
 
-def _scaled_evaluation(evaluation, u, frame):
+def _scaled_evaluation(evaluation, batched, u, frame):
     m = frame.member
     theta = frame.start + frame.scale * u
-    residuals, jacobian = evaluator(evaluation)(theta, m.fixed, m.coefficient_slots, m.initial_slots, m.data)
+    residuals, jacobian = evaluator(evaluation, batched)(theta, m.fixed, m.coefficient_slots, m.initial_slots, m.data)
     if evaluation.local:
         return residuals, jacobian * local_values(frame.scale, m, 1.0)[:, None, :]
     return residuals, jacobian * frame.scale
@@ -380,23 +402,68 @@ def local_product(jacobian, du, member: Member):
     return jnp.einsum("fnk,fk->fn", jacobian, local_values(du, member, 0.0)).ravel()
 
 
+def _tangent(evaluation: Evaluation, jacobian, du, member: Member):
+    """The residuals' tangent ``J du`` (`J` in flight blocks where `evaluation.local`)."""
+    return local_product(jacobian, du, member) if evaluation.local else jacobian @ du
+
+
 @_scaled.defjvp
-def _scaled_jvp(evaluation, primals, tangents):
+def _scaled_jvp(evaluation, batched, primals, tangents):
     u, frame = primals
     du, _ = tangents
-    residuals, jacobian = _scaled_evaluation(evaluation, u, frame)
-    product = local_product(jacobian, du, frame.member) if evaluation.local else jacobian @ du
-    return (residuals, jacobian), (product, jnp.zeros_like(jacobian))
+    residuals, jacobian = _scaled_evaluation(evaluation, batched, u, frame)
+    return (residuals, jacobian), (_tangent(evaluation, jacobian, du, frame.member), jnp.zeros_like(jacobian))
 
 
 class Objective(eqx.Module):
     """``(u, frame) -> (r, (r, dr/du))``: the residuals optimistix minimises, with the
-    residuals and Jacobian at u as `aux`."""
+    residuals and Jacobian at u as `aux`. `batched`: only ever called under `vmap`
+    over several members (`evaluator`)."""
 
     evaluation: Evaluation = eqx.field(static=True)
+    batched: bool = eqx.field(static=True, default=False)
 
     def __call__(self, u, frame: Frame):
-        residuals, jacobian = _scaled(self.evaluation, u, frame)
+        residuals, jacobian = _scaled(self.evaluation, self.batched, u, frame)
+        return residuals, (residuals, jacobian)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _shaped(evaluation: Evaluation, shapes, u, frame: Frame):
+    """Zeros shaped as `_scaled`'s ``(r, dr/du)``, linearised as it is."""
+    return _zeros(shapes, u)
+
+
+def _zeros(shapes, u):
+    zero = 0.0 * jnp.sum(u)  # traced from u, as `_scaled`'s outputs are
+    return tuple(jnp.broadcast_to(zero, shape) for shape in shapes)
+
+
+@_shaped.defjvp
+def _shaped_jvp(evaluation, shapes, primals, tangents):
+    u, frame = primals
+    du, _ = tangents
+    residuals, jacobian = _zeros(shapes, u)
+    return (residuals, jacobian), (_tangent(evaluation, jacobian, du, frame.member), jnp.zeros_like(jacobian))
+
+
+class ShapedObjective(eqx.Module):
+    """`Objective`'s outputs and linearisation (``J du``, one matrix product) without
+    its evaluation: zeros of `shapes` ``((m,), J's shape)``.
+
+    A Gauss-Newton solver's ``init`` traces its objective only for the structure of
+    its state, whose linearisation's jaxpr its ``step`` then applies to the Jacobian it
+    evaluates (optimistix keeps the state's jaxpr); this objective's jaxpr is the same
+    (a test compares them), and costs no trace of the integration, which the
+    corrections' idle slots traced for nothing but these shapes (1.2 s of the 3.6 s
+    of tracing a batch's program on the 2-core machine; a fit's window traces the
+    integration anyway, for its step)."""
+
+    evaluation: Evaluation = eqx.field(static=True)
+    shapes: tuple = eqx.field(static=True)
+
+    def __call__(self, u, frame: Frame):
+        residuals, jacobian = _shaped(self.evaluation, self.shapes, u, frame)
         return residuals, (residuals, jacobian)
 
 
