@@ -14,6 +14,12 @@ Each file's programs are released at its end (`freeflight.release_programs`): a
 pytest-xdist worker runs half the suite and meets more distinct programs than a
 user's session, and JAX's in-memory caches (of `simulate`, `jacobian`) are bounded
 by nothing but that. The next file loads what it needs from the run's folder.
+
+The files reach the workers in pytest-xdist's order (since 3.8: most tests first).
+Handing them out longest first instead (``--no-loadscope-reorder``, an ordered list
+here until 2026-12-24, which that reordering had silently overridden) was slower:
+10:06 against 9:11 back to back, with 18.9 against 16.7 minutes of CPU (files that
+need the same programs ran side by side, both compiling them, is the likely cause).
 """
 
 from __future__ import annotations
@@ -59,17 +65,3 @@ def pytest_runtest_teardown(item, nextitem):
 def pytest_unconfigure(config):
     if os.environ.get(_OWN) == str(os.getpid()):
         shutil.rmtree(os.environ["FREEFLIGHT_CACHE"], ignore_errors=True)
-
-
-#: Files that take longest, run first (pytest-xdist hands whole files to the workers
-#: in collection order: the longest last would leave one worker finishing alone).
-FIRST = ("test_notebooks.py", "test_diagnose_hidden_effects.py", "test_noise.py", "test_profile.py", "test_batch.py",
-         "test_fit_behaviour.py", "test_output_error.py", "test_diagnose_colored.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    def rank(item):
-        name = item.path.name
-        return FIRST.index(name) if name in FIRST else len(FIRST)
-
-    items.sort(key=rank)  # stable: the order within a file is kept

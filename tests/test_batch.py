@@ -167,7 +167,8 @@ def test_sharding_over_two_host_devices_gives_the_same_answers(tmp_path):
                                   "status": list(one.status), "devices": one.info["devices"]}}}}))
     """)
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
+    # The devices come from use_cpu_cores alone; the suite's compiler flags stay (conftest).
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
