@@ -178,21 +178,16 @@ def _state_parts(corrections, member, objective):
     import equinox as eqx
 
     from freeflight import _corrections
+    from freeflight._evaluate import Frame
 
     m, p = member.data.mask.size, member.candidates.shape[-1]
     shapes = ((m,), _corrections._jacobian_shape(corrections, member.data.mask.shape, p))
     structs = (jax.ShapeDtypeStruct(shapes[0], float), jax.ShapeDtypeStruct(shapes[1], float))
-    frame = _evaluate_frame(member, p)
+    frame = Frame(np.zeros(p), np.ones(p), member)
     state = corrections.optimistix.init(objective(shapes), np.zeros(p), frame, {}, structs[0], structs, frozenset())
     dynamic, static = eqx.partition(state, eqx.is_array)
     return ([str(leaf) for leaf in jax.tree.leaves(static)], jax.tree.structure(dynamic),
             [np.shape(leaf) for leaf in jax.tree.leaves(dynamic)])
-
-
-def _evaluate_frame(member, p):
-    from freeflight._evaluate import Frame
-
-    return Frame(np.zeros(p), np.ones(p), member)
 
 
 @pytest.mark.parametrize("solver", ["levenberg-marquardt", "damped-gauss-newton", "gauss-newton"])
@@ -204,7 +199,7 @@ def test_the_solver_state_made_without_the_integration_is_the_objectives(solver,
     shapes, must be those the objective itself gives, dense and by blocks."""
     import dataclasses
 
-    from freeflight import _corrections, _fit
+    from freeflight import _fit
     from freeflight._evaluate import Objective, ShapedObjective
 
     flights = gemini_flights(seed=0)
@@ -239,11 +234,11 @@ def test_a_program_of_many_slots_traces_the_integration_once(monkeypatch):
     traced = []
     original = _evaluate.solve_flight
     monkeypatch.setattr(_evaluate, "solve_flight", lambda *args: (traced.append(1), original(*args))[1])
-    slots = eqx.filter_make_jaxpr(lambda w: _corrections._idle_slots(corrections, w))(window)
+    eqx.filter_make_jaxpr(lambda w: _corrections._idle_slots(corrections, w))(window)
     assert traced == []
     eqx.filter_make_jaxpr(lambda *a: _corrections._run_window(corrections, *a))(
         _corrections._idle_slots(corrections, window), window, np.arange(4), np.asarray(4), np.asarray(True))
-    assert len(traced) == 1 and slots is not None
+    assert len(traced) == 1
     member = jax.tree.map(lambda a: a[0], window)
     arguments = (member.candidates[0], member.fixed, member.coefficient_slots, member.initial_slots, member.data)
     placeholder = _evaluate.evaluator(corrections.evaluation, batched=True)(*arguments)
