@@ -177,11 +177,10 @@ def _state_parts(corrections, member, objective):
     import jax
     import equinox as eqx
 
-    from freeflight import _corrections
-    from freeflight._evaluate import Frame
+    from freeflight._evaluate import Frame, output_shapes
 
-    m, p = member.data.mask.size, member.candidates.shape[-1]
-    shapes = ((m,), _corrections._jacobian_shape(corrections, member.data.mask.shape, p))
+    p = member.candidates.shape[-1]
+    shapes = output_shapes(corrections.evaluation, member.data.mask.shape, p)
     structs = (jax.ShapeDtypeStruct(shapes[0], float), jax.ShapeDtypeStruct(shapes[1], float))
     frame = Frame(np.zeros(p), np.ones(p), member)
     state = corrections.optimistix.init(objective(shapes), np.zeros(p), frame, {}, structs[0], structs, frozenset())

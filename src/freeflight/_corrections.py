@@ -47,7 +47,7 @@ import optimistix as optx
 
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
-from ._evaluate import Evaluation, Frame, Member, Objective, ShapedObjective, local_values
+from ._evaluate import Evaluation, Frame, Member, Objective, ShapedObjective, local_values, output_shapes
 from ._compiled import Program
 
 #: Phases of a slot.
@@ -157,15 +157,6 @@ def trimmed(outcome: Outcome, shape) -> Outcome:
                                jacobian=cut.reshape((f, s * c, -1) if jacobian.ndim == 3 else (f * s * c, -1)))
 
 
-def _jacobian_shape(corrections: Corrections, mask_shape, p: int) -> tuple:
-    """The shape of a member's Jacobian in the corrections: ``(m, p)``, or in flight
-    blocks ``(F, S C, K)`` for a joint fit solved by blocks."""
-    if corrections.blocks is not None:
-        f, s, c = mask_shape
-        return (f, s * c, len(corrections.evaluation.model.parameters))
-    return (int(np.prod(mask_shape)), p)
-
-
 def _column_scale(corrections: Corrections, jacobian):
     """`policy.column_scale` of a dense Jacobian or one in flight blocks."""
     if corrections.blocks is None:
@@ -183,8 +174,8 @@ def _fresh(corrections: Corrections, member: Member):
 
     A Gauss-Newton solver's state is made from `ShapedObjective`, which traces no
     integration (any other solver's from the objective itself)."""
-    m, (p,), dtype = member.data.mask.size, member.candidates.shape[-1:], member.candidates.dtype
-    shapes = ((m,), _jacobian_shape(corrections, member.data.mask.shape, p))
+    (p,), dtype = member.candidates.shape[-1:], member.candidates.dtype
+    shapes = output_shapes(corrections.evaluation, member.data.mask.shape, p)
     f_struct = jax.ShapeDtypeStruct(shapes[0], dtype)
     aux_struct = (f_struct, jax.ShapeDtypeStruct(shapes[1], dtype))
     objective = (ShapedObjective(corrections.evaluation, shapes)
@@ -434,8 +425,7 @@ class _Program:
 def _record_structure(corrections: Corrections, window: Member) -> Outcome:
     """The shapes of an `Outcome` row (with a leading axis of 1), as `_advance` makes it."""
     p = window.candidates.shape[-1]
-    m = int(np.prod(window.data.mask.shape[1:]))
-    jacobian = _jacobian_shape(corrections, window.data.mask.shape[1:], p)
+    (m,), jacobian = output_shapes(corrections.evaluation, window.data.mask.shape[1:], p)
     t = corrections.history
 
     def like(*shape, dtype=float):

@@ -353,13 +353,19 @@ def evaluator(evaluation: Evaluation, batched: bool = False):
     return evaluate
 
 
+def output_shapes(evaluation: Evaluation, mask_shape, p: int) -> tuple:
+    """The shapes of one member's ``(r, J)`` for data of mask shape ``(F, S, C)`` and
+    p free unknowns (`_placed`): ``(F S C,)``, and ``(F S C, p)`` or, where
+    `evaluation.local`, in flight blocks ``(F, S C, K)`` (K: the model's parameters)."""
+    f, s, c = mask_shape
+    jacobian = (f, s * c, len(evaluation.model.parameters)) if evaluation.local else (f * s * c, p)
+    return (f * s * c,), jacobian
+
+
 def _placeholder(evaluation: Evaluation, theta, fixed, coefficient_slots, initial_slots, data: FlightArrays):
-    """NaNs shaped as one member's ``(r, J)`` (`_placed`: ``(F S C,)``, and ``(F S C, p)``
-    or in flight blocks ``(F, S C, K)``)."""
-    f, s, c = data.mask.shape
-    k = coefficient_slots.shape[1] + initial_slots.shape[1]
-    shape = (f, s * c, k) if evaluation.local else (f * s * c, theta.shape[0])
-    return jnp.full((f * s * c,), jnp.nan, theta.dtype), jnp.full(shape, jnp.nan, theta.dtype)
+    """NaNs shaped as one member's ``(r, J)`` (`output_shapes`)."""
+    return tuple(jnp.full(shape, jnp.nan, theta.dtype)
+                 for shape in output_shapes(evaluation, data.mask.shape, theta.shape[0]))
 
 
 # -- the objective of the corrections ---------------------------------------------------------
