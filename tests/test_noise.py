@@ -253,6 +253,12 @@ def test_the_integration_is_tightened_to_the_noise_or_a_loose_one_is_warned_abou
     assert any("refitted at rtol" in note for note in tightened.notes)
     assert kept.problem.integrator.rtol == 1e-6
     assert tightened.parameters["C3"].value == pytest.approx(TRUE["C3"], rel=1e-4)
+    # The move named is that of the whole refit at 100x tighter tolerances (a
+    # `FitResult` of it, made here; the check judges its corrections alone).
+    refit = ff.solve(kept.problem.with_integrator(ff.Integrator(rtol=1e-8, atol=1e-8)), kept.free_values)
+    moved = np.max(np.abs(refit.fitted["f"]["alpha"] - kept.fitted["f"]["alpha"])) / kept.noise["alpha"]
+    named = [w for w in kept.warnings if "tighten the integrator" in w]
+    assert len(named) == 1 and f"moves the fitted alpha by {moved:.2g} of its sigma" in named[0]
     noisy = ff.Flight("f", STATIONS, {"alpha": clean + rng.normal(0, SIGMA, len(STATIONS))})
     plain = ff.fit("pitch-cubic", noisy)
     assert plain.problem.integrator.rtol == 1e-6 and not plain.notes
@@ -307,3 +313,23 @@ def test_the_command_line_refuses_bad_noise_and_interpolation(tmp_path, capsys, 
     status = cli.main(["fit", str(bundled("gemini.csv")), "--model", "pitch-cubic", "--quiet", *arguments])
     err = capsys.readouterr().err
     assert status == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("change, mask, sigma, expected", [
+    ({(0, 1, 1): 0.02}, None, [1.0, 0.5], (0.04, 1)),  # in sigmas of its own channel
+    ({(0, 1, 1): 0.02, (1, 2, 0): 0.03}, None, [1.0, 1.0], (0.03, 0)),  # the largest, anywhere
+    ({(0, 1, 1): 5.0}, (0, 1, 1), [1.0, 1.0], (0.0, 0)),  # not measured there: no move
+    ({(0, 0, 0): 1e-9}, None, [0.0, 1.0], (np.inf, 0)),  # a sigma of 0 admits no move
+    ({(1, 0, 1): np.nan}, None, [1.0, 1.0], (np.inf, 1)),  # nor does a non-finite one
+])
+def test_the_integration_move_is_the_largest_change_in_sigmas_where_measured(change, mask, sigma, expected):
+    from freeflight import _policy as policy
+
+    coarse = np.linspace(-1.0, 1.0, 12).reshape(2, 3, 2)
+    fine, measured = coarse.copy(), np.ones_like(coarse)
+    for where, delta in change.items():
+        fine[where] += delta
+    if mask is not None:
+        measured[mask] = 0.0
+    moved, channel = policy.integration_move(fine, coarse, measured, sigma)
+    assert channel == expected[1] and moved == pytest.approx(expected[0], rel=1e-9)

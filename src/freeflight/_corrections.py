@@ -401,6 +401,7 @@ class _Program:
         self._idle = Program("idle-slots", functools.partial(_idle_slots, corrections), corrections)
         self._window = Program("window", self._run_flat, corrections)
         self._starts: dict = {}
+        self._idle_slots: dict = {}  # (shapes, device) -> idle slots, for one slot
 
     def _run_flat(self, slot_leaves, window, idents, n_window, drain):
         structure = self._idle.output_structure(window)
@@ -410,11 +411,18 @@ class _Program:
 
     def start(self, window: Member, device=None):
         """``(idle slots, outcome row structure)`` for windows shaped like `window`
-        (built once per shapes: the slots' contents are placeholders)."""
+        (built once per shapes: the slots' contents are placeholders). The idle slot
+        of a one-slot program is kept and reused (its call costs a tenth of a fit's
+        corrections; the programs do not consume their inputs)."""
         key = tuple((np.shape(a), np.asarray(a).dtype.str) for a in jax.tree.leaves(window))
         if key not in self._starts:
             self._starts[key] = _record_structure(self.corrections, window)
-        return self._idle(window, device=device), self._starts[key]
+        idle = self._idle_slots.get((key, device))
+        if idle is None:
+            idle = self._idle(window, device=device)
+            if self.corrections.slots == 1:
+                self._idle_slots[key, device] = idle
+        return idle, self._starts[key]
 
     def window(self, slots: list, window: Member, idents, n_window, drain, device=None):
         """One call of the queue (`_run_window`): ``(slots, packed outcome rows)``."""

@@ -201,11 +201,13 @@ def _check_integration(result: FitResult, options: dict, *, adjust: bool) -> Fit
     """`result`, its integration checked at the solution: refitted from it at
     tolerances `policy.TIGHTER` times smaller (the same compiled program: the
     tolerances are data), the fitted channels may move by at most
-    `policy.INTEGRATION_SHARE` of their sigmas (`result.noise`). Where they move
-    more, with `adjust` (the default integrator) the finer fit is kept and checked
-    again (at most `policy.TIGHTENINGS` times), and a warning says so; without it
-    (the user's integrator) the result stays and a warning says how far off its
-    integration is. A result that did not converge is returned as it is."""
+    `policy.INTEGRATION_SHARE` of their sigmas (`result.noise`;
+    `policy.integration_move`). Where they move more, with `adjust` (the default
+    integrator) the finer fit is kept and checked again (at most
+    `policy.TIGHTENINGS` times), and a warning says so; without it (the user's
+    integrator) the result stays and a warning says how far off its integration is.
+    A result that did not converge is returned as it is. A refit that is not kept
+    is judged from its corrections alone (no `FitResult` is made of it)."""
     if not result.converged:
         return result
     kept = []
@@ -215,21 +217,30 @@ def _check_integration(result: FitResult, options: dict, *, adjust: bool) -> Fit
             break
         finer = dataclasses.replace(coarse, rtol=max(coarse.rtol / policy.TIGHTER, policy.FINEST_TOLERANCE),
                                     atol=max(coarse.atol / policy.TIGHTER, policy.FINEST_TOLERANCE))
+        problem = result.problem.with_integrator(finer)
         try:
-            refit, caught = _quiet(result.problem.with_integrator(finer), result.free_values, options)
+            name, outcome, notes = _converged(problem, result.free_values, options)
         except FitError:
             break
-        moved, channel = _largest_move(result, refit) if refit.converged else (0.0, "")
+        if outcome is None:  # the finer corrections do not converge: nothing to compare
+            break
+        sigma = [result.noise.get(c) or 0.0 for c in result.model.channel_names]
+        moved, k = policy.integration_move(residuals_in_units(problem, outcome.residuals),
+                                           residuals_in_units(result.problem, result.residual_vector),
+                                           problem.data.mask, sigma)
         if moved <= policy.INTEGRATION_SHARE:
             break
-        where = (f"the integration at rtol {coarse.rtol:g}, atol {coarse.atol:g} moves the fitted {channel} by "
-                 f"{moved:.2g} of its sigma (more than {policy.INTEGRATION_SHARE:g})")
+        where = (f"the integration at rtol {coarse.rtol:g}, atol {coarse.atol:g} moves the fitted "
+                 f"{result.model.channel_names[k]} by {moved:.2g} of its sigma (more than {policy.INTEGRATION_SHARE:g})")
         if not adjust:
             result = _noted(result, f"{where}: tighten the integrator (e.g. Integrator(rtol={finer.rtol:g}, "
                                     f"atol={finer.atol:g}))")
             break
-        result, kept = _continued(result, refit, "integration"), caught
-        result = _noted(result, f"{where}; refitted at rtol {finer.rtol:g}, atol {finer.atol:g}")
+        with warnings.catch_warnings(record=True) as kept:  # shown once the last kept refit is known
+            warnings.simplefilter("always")
+            refit = make_result(problem, outcome, solver=name, notes=notes)
+        result = _noted(_continued(result, refit, "integration"), f"{where}; refitted at rtol {finer.rtol:g}, "
+                                                                  f"atol {finer.atol:g}")
     _replay(kept)
     return result
 
@@ -302,20 +313,6 @@ def _replay(caught) -> None:
     """Show the warnings `_quiet` kept."""
     for warning in caught:
         warnings.warn(warning.message, warning.category, stacklevel=4)
-
-
-def _largest_move(a: FitResult, b: FitResult) -> tuple[float, str]:
-    """The largest change of a fitted channel between fits `a` and `b`, in units of
-    the channel's sigma in `a`, and that channel."""
-    worst, channel = 0.0, ""
-    for name, fitted in a.fitted.items():
-        for c, values in fitted.items():
-            sigma = a.noise.get(c) or 0.0
-            change = float(np.nanmax(np.abs(np.asarray(values) - np.asarray(b.fitted[name][c])), initial=0.0))
-            moved = change / sigma if sigma > 0 else (np.inf if change > 0 else 0.0)
-            if moved > worst:
-                worst, channel = moved, c
-    return worst, channel
 
 
 def _continued(first: FitResult, refit: FitResult, why: str, **fields) -> FitResult:
@@ -398,12 +395,49 @@ def solve(
     solver's best.
     """
     check_options(solver, max_iterations)
+    attempts, notes, best = policy.attempts(solver), [], None
+    for number, (name, chosen, note) in enumerate(_attempts(problem, start, solver=solver,
+                                                            max_iterations=max_iterations)):
+        notes += [note] if note else []
+        result = make_result(problem, chosen, solver=name, notes=notes)
+        best = result if best is None or (not best.converged and result.ssr < best.ssr) else best
+        if result.converged or number == len(attempts) - 1:
+            best = result if result.converged else best
+            if on_iteration is not None:
+                for record in best.log:
+                    on_iteration(record)
+            return best
+        notes.append(_restarted(name, result.status, attempts))
+    raise AssertionError("unreachable")
+
+
+def _converged(problem: Problem, start, options: dict):
+    """``(solver name, outcome, notes)`` of the first of `solve`'s attempts that
+    converges, without a `FitResult` (``outcome`` None where none does)."""
+    attempts, notes = policy.attempts(options.get("solver", "auto")), []
+    for name, outcome, note in _attempts(problem, start, **options):
+        notes += [note] if note else []
+        if int(outcome.status) == _corrections.CONVERGED:
+            return name, outcome, notes
+        notes.append(_restarted(name, _corrections.STATUS[int(outcome.status)], attempts))
+    return None, None, notes
+
+
+def _restarted(name: str, status: str, attempts) -> str:
+    return f"{name} did not converge ({status}); restarted with {attempts[-1]}"
+
+
+def _attempts(problem: Problem, start, *, solver="auto", max_iterations: int = policy.MAX_ITERATIONS):
+    """The corrections of `solve`, one solver of `policy.attempts(solver)` at a time:
+    yields ``(solver name, chosen outcome, note or None)``, the outcome (NumPy,
+    trimmed to the problem's stations) the converged one of least sum of squares
+    among the candidates tried (`solve`), the note saying where it came from when
+    not from the start closest to the data. Raises `FitError` where the starting
+    values do not integrate."""
     candidates = np.atleast_2d(np.asarray(start, dtype=float))
     padded, shape = problem.padded(), np.shape(problem.data.mask)
     members = [padded.member(candidates)] + [padded.member(c) for c in candidates] * (len(candidates) > 1)
-    attempts = policy.attempts(solver)
-    notes, best = [], None
-    for attempt in attempts:
+    for attempt in policy.attempts(solver):
         name = attempt if isinstance(attempt, str) else type(attempt).__name__
         program = corrections(padded, attempt, int(max_iterations))
         ranked = _corrections.run(program, [0], lambda ids: _corrections.stack([members[0]]))[0]
@@ -421,17 +455,9 @@ def solve(
                          if int(alone[i].status) != _corrections.START_FAILED]
         chosen = min(outcomes, key=lambda o: (int(o.status) != _corrections.CONVERGED,
                                              float(np.sum(np.asarray(o.residuals) ** 2))))
+        note = None
         if chosen is not ranked:
-            notes.append(f"{name} did not converge from the start closest to the data; converged from "
-                         "another start candidate" if int(chosen.status) == _corrections.CONVERGED else
-                         f"{name} did not converge from any start candidate")
-        result = make_result(problem, chosen, solver=name, notes=notes)
-        best = result if best is None or (not best.converged and result.ssr < best.ssr) else best
-        if result.converged or attempt == attempts[-1]:
-            best = result if result.converged else best
-            if on_iteration is not None:
-                for record in best.log:
-                    on_iteration(record)
-            return best
-        notes.append(f"{name} did not converge ({result.status}); restarted with {attempts[-1]}")
-    raise AssertionError("unreachable")
+            note = (f"{name} did not converge from the start closest to the data; converged from "
+                    "another start candidate" if int(chosen.status) == _corrections.CONVERGED else
+                    f"{name} did not converge from any start candidate")
+        yield name, chosen, note

@@ -86,6 +86,24 @@ TIGHTER = 100.0
 TIGHTENINGS = 2
 FINEST_TOLERANCE = 1e-12
 
+
+def integration_move(fine, coarse, mask, sigma) -> tuple[float, int]:
+    """How far a refit at finer tolerances moved the fitted channels: the largest
+    change between `fine` and `coarse` ``(..., C)`` (residuals or fitted values in the
+    channels' units) where measured (`mask` > 0), in units of its channel's sigma
+    ``(C,)``, and that channel's index. A change where the sigma is 0, or one that is
+    not finite, counts as infinite. The integration passes while the move is at most
+    `INTEGRATION_SHARE`."""
+    fine, coarse = np.asarray(fine, dtype=float), np.asarray(coarse, dtype=float)
+    change = np.where(np.asarray(mask) > 0, np.abs(fine - coarse), 0.0).reshape(-1, fine.shape[-1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(change > 0, change / np.asarray(sigma, dtype=float), 0.0)
+    relative = np.where(np.isnan(change) | np.isnan(relative), np.inf, relative)
+    if relative.size == 0:
+        return 0.0, 0
+    worst = np.unravel_index(int(np.argmax(relative)), relative.shape)
+    return float(relative[worst]), int(worst[1])
+
 #: A converged fit is still called poor (a warning says so, `freeflight._fit`) where
 #: its residuals are more than `POOR_FIT` times what comparable fits reach: the
 #: scatter of the data about local cubics (`freeflight._noise.scatter`, an upper

@@ -285,22 +285,14 @@ def _finer(queue: _Queue, stacked, outcomes, rows, sigma):
     """``(stack at tolerances policy.TIGHTER times smaller, {row: finer outcome})``:
     `rows` (those not yet at `policy.FINEST_TOLERANCE`) refitted finer from their
     solutions, the outcomes kept where the fitted channels moved by more than
-    `policy.INTEGRATION_SHARE` of their sigmas (`_moved`)."""
+    `policy.INTEGRATION_SHARE` of their sigmas (`policy.integration_move`)."""
     tolerance = np.asarray(stacked.tolerance)
     trial = dataclasses.replace(stacked, tolerance=np.maximum(tolerance / policy.TIGHTER, policy.FINEST_TOLERANCE))
     rows = [i for i in rows if np.min(tolerance[i]) > policy.FINEST_TOLERANCE]
     refits = queue.refit(rows, trial, outcomes) if rows else {}
     return trial, {i: refit for i, refit in refits.items() if refit.status == _corrections.CONVERGED
-                   and _moved(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i], sigma[i])}
-
-
-def _moved(fine, coarse, mask, sigma) -> bool:
-    """Whether the fitted channels ``(S, C)`` moved between two fits by more than
-    `policy.INTEGRATION_SHARE` of their sigmas ``(C,)`` (any move where a sigma is 0)."""
-    change = np.abs(np.asarray(fine) - np.asarray(coarse)) * (np.asarray(mask) > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        relative = np.where(change > 0, change / np.asarray(sigma), 0.0)
-    return bool(np.nanmax(np.where(np.isnan(relative), np.inf, relative), initial=0.0) > policy.INTEGRATION_SHARE)
+                   and policy.integration_move(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i],
+                                               sigma[i])[0] > policy.INTEGRATION_SHARE}
 
 
 def _relax(queue: _Queue, stacked, outcomes):
