@@ -1,5 +1,9 @@
 """Bad input to the range models (`six-dof`, `point-mass`): one-line errors naming
-the shot and the station; missing channels are allowed."""
+the shot and the station; missing channels are allowed.
+
+The shot is the catalog's example (`six_dof.EXAMPLE`: 50 stations over 150 m) and its
+fits are the default ones, so that they run the compiled corrections the catalog's
+own test of the model runs (`test_models_catalog.py`), not programs of their own."""
 
 from __future__ import annotations
 
@@ -15,12 +19,12 @@ NOISE = {"t": 1e-6, "y": 5e-4, "z": 5e-4, "theta": 0.1, "psi": 0.1}
 @pytest.fixture(scope="module")
 def shot():
     example = six_dof.EXAMPLE
-    return ff.synthesize("six-dof", example.values, stations=20, length=100.0, first=2.0,
-                         constants=dict(example.constants), noise=NOISE)[0].replace(name="shot7")
+    return ff.synthesize("six-dof", example.values, stations=example.stations, length=example.length,
+                         first=example.first, constants=dict(example.constants), noise=NOISE)[0].replace(name="shot7")
 
 
 def _fit(flight):
-    return ff.fit("six-dof", [flight], noise=NOISE, max_iterations=1)
+    return ff.fit("six-dof", [flight], noise=NOISE)
 
 
 def _changed(flight, column, index, value):
@@ -37,7 +41,8 @@ def test_missing_constant_names_the_shot_and_the_constant(shot):
 
 def test_time_of_arrival_that_decreases_names_the_station(shot):
     bad = _changed(shot, "t", 9, shot.columns["t"][7])
-    with pytest.raises(ff.DataError, match=r"shot 'shot7': time of arrival does not increase.*x = 4[0-9.]+") as error:
+    with pytest.raises(ff.DataError, match=rf"shot 'shot7': time of arrival does not increase.*x = {shot.x[9]:g}") \
+            as error:
         _fit(bad)
     assert "\n" not in str(error.value)
 
@@ -63,11 +68,10 @@ def test_channels_may_be_missing_at_stations_and_altogether(shot):
     """A station without angles, and a range that photographs no angle at all (time
     and position only): both fit."""
     gaps = _changed(_changed(shot, "theta", 5, np.nan), "psi", 6, np.nan)
-    assert _fit(gaps).n_observations == 5 * 20 - 2
+    assert _fit(gaps).n_observations == 5 * 50 - 2
     columns = {k: v for k, v in shot.columns.items() if k not in ("theta", "psi")}
-    positions_only = ff.fit("point-mass", [shot.replace(columns=columns)], noise={"t": 1e-6, "y": 5e-4, "z": 5e-4},
-                            max_iterations=1)
-    assert positions_only.n_observations == 3 * 20
+    positions_only = ff.fit("point-mass", [shot.replace(columns=columns)], noise={"t": 1e-6, "y": 5e-4, "z": 5e-4})
+    assert positions_only.converged and positions_only.n_observations == 3 * 50
 
 
 def test_a_twist_of_zero_is_refused(shot):
