@@ -8,6 +8,12 @@ stations over 200 ft, 0.1 deg noise), every tool starting from the same values:
 - 4 unknowns, initial state known (what aeroid can fit), 20% off: all of them,
   aeroid with its finite-difference and its JAX path.
 
+SciPy is run twice: at its defaults (the integration at `peers.RTOL`), and at the
+cheapest of `peers.TUNED` (tighter integration, a larger finite-difference step,
+tighter MINPACK stopping) whose fit comes as close to the exact minimum as
+freeflight's `fit`: the issue's "at equal accuracy" (`speedup_vs_scipy_equal_accuracy`;
+NaN where no setting reaches it).
+
 Reported: time per fit after compilation (median of at least 3 calls and 1 s of
 them; `fit` with the default solver sampled before and after the peers of its
 case), compile time (first call minus a later one), coefficients, sd, and the
@@ -154,6 +160,14 @@ def main(argv=None):
         out, wall, cpu = C.timed(lambda: peers.scipy_fit([flight], start, known_ic), slow_repeats)
         record("scipy least_squares lm", unknowns, label, out["values"], out["sd"], wall, cpu, 0.0, exact,
                f"finite differences, {out['evaluations']} residual evaluations, success={out['converged']}")
+        # SciPy at freeflight's accuracy: the cheapest of peers.TUNED whose fit comes as
+        # close to the exact minimum as freeflight's `fit` (timed once, in the search).
+        target = distance(freeflight_values(headline["result"], flight), exact)
+        out = peers.scipy_at_accuracy([flight], start, known_ic, lambda v: distance(v, exact), target)
+        settings = ", ".join(f"{k} {v:g}" for k, v in out["settings"].items())
+        record("scipy least_squares lm, freeflight's accuracy", unknowns, label, out["values"], out["sd"], out["s"],
+               float("nan"), 0.0, exact, f"{settings}; {out['evaluations']} residual evaluations, success="
+               f"{out['converged']}" + ("" if out["reached"] else f"; does not reach {target:.1e}"))
         out, wall, cpu = C.timed(lambda: peers.lmfit_fit([flight], start, known_ic), slow_repeats)
         record("lmfit leastsq", unknowns, label, out["values"], out["sd"], wall, cpu, 0.0, exact,
                f"finite differences, {out['evaluations']} residual evaluations, success={out['converged']}")
@@ -173,9 +187,13 @@ def main(argv=None):
         record(f"aeroid identify ({gradient})", 4, "20% off", out["values"], out["sd"], wall, cpu,
                max(first - wall, 0.0) if gradient == "jax" else 0.0, exact4, note)
 
-    scipy_time = {(r["unknowns"], r["start"]): r["s_per_fit"] for r in rows if r["tool"].startswith("scipy")}
+    scipy_time = {(r["unknowns"], r["start"]): r["s_per_fit"] for r in rows if r["tool"] == "scipy least_squares lm"}
+    tuned = {(r["unknowns"], r["start"]): r for r in rows if r["tool"].startswith("scipy least_squares lm, ")}
     for row in rows:
         row["speedup_vs_scipy"] = scipy_time[row["unknowns"], row["start"]] / row["s_per_fit"]
+        peer = tuned.get((row["unknowns"], row["start"]))
+        reached = peer is not None and "does not reach" not in peer["note"]
+        row["speedup_vs_scipy_equal_accuracy"] = peer["s_per_fit"] / row["s_per_fit"] if reached else float("nan")
 
     with tempfile.TemporaryDirectory() as folder:
         csv = os.path.join(folder, "b1.csv")
@@ -198,7 +216,8 @@ def main(argv=None):
                               "total_min_s": measured[0]["total_s"], "total_max_s": measured[-1]["total_s"],
                               "rounds": measured})
 
-    columns = ["tool", "unknowns", "start", "s_per_fit", "speedup_vs_scipy", "compile_s", "sd_deg", "max_rel_from_minimum",
+    columns = ["tool", "unknowns", "start", "s_per_fit", "speedup_vs_scipy", "speedup_vs_scipy_equal_accuracy",
+               "compile_s", "sd_deg", "max_rel_from_minimum",
                "C1", "C2", "C3", "C4"]
     print(C.table(rows, columns, "B1: one flight, Eq. 2"))
     print()

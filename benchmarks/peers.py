@@ -38,7 +38,7 @@ class _Budget(Exception):
     pass
 
 
-def _alpha(coef, y0, x):
+def _alpha(coef, y0, x, rtol=None):
     c1, c2, c3, c4 = coef
     calls = [0]
 
@@ -51,7 +51,7 @@ def _alpha(coef, y0, x):
 
     try:
         with np.errstate(all="ignore"):
-            solution = solve_ivp(rhs, (0.0, float(x[-1])), y0, t_eval=x, rtol=RTOL, atol=ATOL)
+            solution = solve_ivp(rhs, (0.0, float(x[-1])), y0, t_eval=x, rtol=rtol or RTOL, atol=rtol or ATOL)
     except _Budget:
         solution = None
     if solution is None or not solution.success or solution.y.shape[1] != len(x) or \
@@ -63,8 +63,9 @@ def _alpha(coef, y0, x):
 class _Problem:
     """Shared coefficients, per-flight initial conditions (or known ones)."""
 
-    def __init__(self, flights, start: dict, known_ic: dict | None):
+    def __init__(self, flights, start: dict, known_ic: dict | None, rtol: float | None = None):
         self.flights = list(flights)
+        self.rtol = rtol
         self.known_ic = known_ic
         self.names = list(COEFFICIENTS)
         if known_ic is None:
@@ -81,7 +82,7 @@ class _Problem:
                 y0 = theta[4 + 2 * i: 6 + 2 * i]
             else:
                 y0 = [self.known_ic[f"alpha0[{f.name}]"], self.known_ic[f"dalpha0[{f.name}]"]]
-            out.append(f.columns["alpha"] - _alpha(theta[:4], y0, f.x))
+            out.append(f.columns["alpha"] - _alpha(theta[:4], y0, f.x, self.rtol))
         return np.concatenate(out)
 
     def report(self, theta):
@@ -90,14 +91,42 @@ class _Problem:
                 "sd": math.sqrt(float(r @ r) / max(len(r) - len(theta), 1)), "evaluations": self.evaluations}
 
 
-def scipy_fit(flights, start: dict, known_ic: dict | None = None) -> dict:
-    """MINPACK Levenberg-Marquardt with finite differences (SciPy's defaults)."""
+def scipy_fit(flights, start: dict, known_ic: dict | None = None, *, rtol: float | None = None,
+              diff_step: float | None = None, tol: float = 1e-8) -> dict:
+    """MINPACK Levenberg-Marquardt with finite differences: SciPy's defaults (and
+    the integration at `RTOL`) unless given: the integration's ``rtol = atol``, the
+    finite differences' relative step, and MINPACK's ``xtol = ftol``."""
     from scipy.optimize import least_squares
 
-    problem = _Problem(flights, start, known_ic)
-    solution = least_squares(problem.residuals, problem.theta0, method="lm")
+    problem = _Problem(flights, start, known_ic, rtol)
+    solution = least_squares(problem.residuals, problem.theta0, method="lm", xtol=tol, ftol=tol, diff_step=diff_step)
     out = problem.report(solution.x)
     out["converged"] = bool(solution.success)
+    out["settings"] = {"rtol": rtol or RTOL, "diff_step": diff_step, "tol": tol}
+    return out
+
+
+#: SciPy settings that reach freeflight's accuracy, cheapest first (measured on the
+#: B1 flight from freeflight's data-based start, 2026-12-24: 2.8e-4 and 2.2e-5 from
+#: the exact minimum, against 2.7e-2 at the defaults): the finite differences need
+#: a step well above the integration's error, and MINPACK tighter stopping.
+TUNED = ({"rtol": 1e-10, "diff_step": 1e-6, "tol": 1e-12}, {"rtol": 1e-11, "diff_step": 1e-7, "tol": 1e-12},
+         {"rtol": 1e-12, "diff_step": 1e-7, "tol": 1e-12})
+
+
+def scipy_at_accuracy(flights, start: dict, known_ic: dict | None, distance, target: float) -> dict:
+    """`scipy_fit` at the first of the `TUNED` settings whose fit comes within
+    `target` of the exact minimum (``distance(values)``), with its wall time
+    (``"s"``); the last one tried, with ``"reached": False``, where none does."""
+    import time
+
+    for settings in TUNED:
+        began = time.perf_counter()
+        out = scipy_fit(flights, start, known_ic, **settings)
+        out["s"] = time.perf_counter() - began
+        out["reached"] = bool(out["converged"] and distance(out["values"]) <= target)
+        if out["reached"]:
+            break
     return out
 
 
