@@ -52,7 +52,9 @@ def test_fixed_and_per_flight_choices_are_honoured():
 
 
 def test_non_convergence_returns_best_iterate_flagged():
-    result = ff.fit("pitch-cubic", gemini_flights(seed=0), max_iterations=2)
+    # A budget of 3, as test_cli's diagnose test gives its base fit of the same
+    # shapes: the two share their compiled corrections (a budget is part of a program).
+    result = ff.fit("pitch-cubic", gemini_flights(seed=0), max_iterations=3)
     assert not result.converged
     assert result.status == "max-iterations"
     assert all(np.isfinite(p.value) for p in result.parameters.values())

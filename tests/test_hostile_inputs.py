@@ -21,7 +21,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import freeflight as ff
@@ -325,6 +325,9 @@ WRONG = st.one_of(st.none(), st.integers(), st.floats(), TEXT, st.lists(st.integ
 def test_fuzz_api_arguments(result, name, value):
     """A wrong argument raises a documented error (a FreeflightError, or TypeError for
     a wrong type), never an IndexError, KeyError or AttributeError from inside."""
+    # A budget of 1 to 100,000 steps is no wrong argument, and each would compile
+    # corrections of its own (a budget is part of the program): drawn, not tried.
+    assume(not (name == "max_iterations" and type(value) is int and 1 <= value <= 100_000))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
