@@ -217,3 +217,21 @@ def test_start_is_a_rough_case4_start():
         assert refined[name] == pytest.approx(rt.CASE4[name], rel=1e-3, abs=1e-5)
     fixed = MODEL.start(MODEL, ff.Flights([flight]), {"p0": 0.3, "p1": 0.0})
     assert all("p0" not in s and "p1" not in s for s in (fixed if isinstance(fixed, list) else [fixed]))
+
+
+def test_the_continuation_fits_integrate_as_the_fit_they_start(monkeypatch):
+    """The start's continuation fits take the integrator of the fit whose start they
+    make (a user's ``Integrator(blow_up=1e6)`` in notebook 04: there the last stage
+    then runs the fit's own compiled corrections); other tolerances here, so that
+    this test compiles nothing new."""
+    from freeflight import _fit, _start
+
+    model = model_trajectory(rt.CASE4)
+    flight = ff.Flight("r1", STATIONS, {"theta": model["theta"], "psi": model["psi"],
+                                        "Ix_Iy": np.full(STATIONS.size, rt.CASE4["Ix_Iy"])})
+    seen, fit = [], _fit.fit
+    monkeypatch.setattr(_fit, "fit", lambda *args, **options: seen.append(options["integrator"]) or fit(*args, **options))
+    integrator = ff.Integrator(rtol=1e-7, atol=1e-7)
+    ff.Problem.build(MODEL, ff.Flights([flight]), integrator=integrator).start_candidates()
+    assert len(seen) == 2 and all(i == integrator for i in seen)
+    assert _start._INTEGRATOR.get() is None  # only while the start is made

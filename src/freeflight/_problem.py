@@ -51,7 +51,7 @@ from ._noise import Noise
 from ._noise import resolve as resolve_noise
 from ._parameters import Layout, mapping_argument, parameter_value, split_name
 from ._simulate import FlightArrays, Integrator, pad_stations, stack_flights
-from ._start import default_start
+from ._start import default_start, integrating
 
 #: Values a fit reads (stations, measured channels, known constants and profiles)
 #: must be below this in magnitude (see the module docstring).
@@ -246,7 +246,7 @@ class Problem:
         """The model's data-based start candidates, computed once per problem (a fit
         with a guess uses them twice: under the guess and alone)."""
         try:  # a heuristic's values are checked where they are used: its overflows need no warning
-            with np.errstate(all="ignore"):
+            with np.errstate(all="ignore"), integrating(self.integrator):
                 suggested = self.model.start(self.model, self.flights, self._shared_fixed) or {}
         except Exception as error:  # a start heuristic must never stop a fit
             warnings.warn(f"model {self.model.name!r}: starting-value estimate failed ({error}); using defaults",

@@ -21,12 +21,30 @@ They take rows of flights where that is natural, so that vectorised batch starts
 
 from __future__ import annotations
 
-
+import contextlib
+import contextvars
 import functools
 
 import numpy as np
 
 from ._interpolate import spline_coefficients
+
+#: The integrator of the fit whose start a model's heuristic is making (`integrating`;
+#: None: the default), which `continued`'s fits integrate with.
+_INTEGRATOR: contextvars.ContextVar = contextvars.ContextVar("freeflight_start_integrator", default=None)
+
+
+@contextlib.contextmanager
+def integrating(integrator):
+    """Within it, `continued`'s fits integrate with `integrator`, as the fit whose start
+    they make (`Problem.start_candidates` enters it around the model's heuristic): the
+    same integration for the same path, and the last stage, whose unknowns are the
+    fit's own, runs the fit's compiled corrections instead of compiling its own."""
+    token = _INTEGRATOR.set(integrator)
+    try:
+        yield
+    finally:
+        _INTEGRATOR.reset(token)
 
 
 def measured(flight, channel):
@@ -353,7 +371,8 @@ def continued(model, flights, fixed, start: dict, stages) -> dict:
     A fit to the first cycles of an oscillation has no wrong minima a cycle away;
     each longer stage starts close enough to its own. Returns the last stage's
     values (per-flight names as the fit gives them), or `start` where a stage fails.
-    Inner fits skip the integration check and say nothing (the outer fit does both).
+    Inner fits integrate as the fit whose start they make (`integrating`), skip the
+    integration check and say nothing (the outer fit does both).
     """
     import warnings
 
@@ -378,7 +397,7 @@ def continued(model, flights, fixed, start: dict, stages) -> dict:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 result = fit(model, Flights(parts), fix=held, free=freed, guess=guess, restart=False,
-                             check_integration=False)
+                             integrator=_INTEGRATOR.get(), check_integration=False)
         except (FreeflightError, ArithmeticError, ValueError, np.linalg.LinAlgError):
             return start
         if not result.converged:
