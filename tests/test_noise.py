@@ -266,14 +266,15 @@ def test_the_integration_is_tightened_to_the_noise_or_a_loose_one_is_warned_abou
 
 def test_fit_batch_checks_its_integration_against_the_noise(clean):
     """`fit_batch` runs `fit`'s check on its flights of least noise first: at 0.3 deg
-    nothing is refitted; at 1e-5 deg every flight is, and recovers C3 to 1e-4."""
+    nothing is refitted; at 1e-5 deg every flight is, and recovers C3 to 1e-4. (40
+    flights: the 64 slots of the white-noise test's batches, one compiled program.)"""
     rng = np.random.default_rng(9)
-    noisy = [ff.Flight(f"f{k}", STATIONS, {"alpha": clean + rng.normal(0, SIGMA, len(STATIONS))}) for k in range(20)]
-    quiet = [ff.Flight(f"q{k}", STATIONS, {"alpha": clean + rng.normal(0, 1e-5, len(STATIONS))}) for k in range(20)]
+    noisy = [ff.Flight(f"f{k}", STATIONS, {"alpha": clean + rng.normal(0, SIGMA, len(STATIONS))}) for k in range(40)]
+    quiet = [ff.Flight(f"q{k}", STATIONS, {"alpha": clean + rng.normal(0, 1e-5, len(STATIONS))}) for k in range(40)]
     assert ff.fit_batch("pitch-cubic", noisy).info["tightened"] == 0
     with pytest.warns(ff.FreeflightWarning, match="refitted at tighter tolerances"):
         batch = ff.fit_batch("pitch-cubic", quiet)
-    assert batch.info["tightened"] == 20 and batch.n_converged == 20
+    assert batch.info["tightened"] == 40 and batch.n_converged == 40
     np.testing.assert_allclose(batch.value("C3"), TRUE["C3"], rtol=1e-4)
 
 
