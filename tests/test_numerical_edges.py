@@ -22,7 +22,7 @@ from freeflight._errors import DataError, FitError, FreeflightError, FreeflightW
 from freeflight._problem import LARGEST, Problem, magnitude_problem
 from freeflight._start import extrapolate_to_origin
 
-X = np.linspace(5.0, 200.0, 12)
+X = np.linspace(5.0, 200.0, 24)  # the stations of test_batch.py: single fits share its program
 GEMINI = ff.models.get("pitch-cubic").example.values
 ALL_FIXED = dict(GEMINI)
 
