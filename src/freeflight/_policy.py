@@ -104,6 +104,7 @@ def integration_move(fine, coarse, mask, sigma) -> tuple[float, int]:
     worst = np.unravel_index(int(np.argmax(relative)), relative.shape)
     return float(relative[worst]), int(worst[1])
 
+
 #: A converged fit is still called poor (a warning says so, `freeflight._fit`) where
 #: its residuals are more than `POOR_FIT` times what comparable fits reach: the
 #: scatter of the data about local cubics (`freeflight._noise.scatter`, an upper
