@@ -108,7 +108,7 @@ def _absurd(kind: str) -> ff.Flight:
 
 ABSURD = ["cell-1e150", "flight-1e150", "cell-1e308", "x-1e308", "x-times-1e300", "at-the-limit"]
 WHERE = {"cell-1e150": ("row 4", "'alpha'"), "flight-1e150": ("row 1", "'alpha'"), "cell-1e308": ("row 4", "'alpha'"),
-         "x-1e308": ("row 12", "'x'"), "x-times-1e300": ("row 1", "'x'"), "at-the-limit": ("row 4", "'alpha'")}
+         "x-1e308": (f"row {X.size}", "'x'"), "x-times-1e300": ("row 1", "'x'"), "at-the-limit": ("row 4", "'alpha'")}
 
 
 @pytest.mark.parametrize("kind", ABSURD)
