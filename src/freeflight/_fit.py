@@ -32,7 +32,7 @@ from ._compiled import PHASES, spent, timing
 from ._cpu import one_blas_thread
 from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
-from ._result import FitResult, IterationRecord, make_result, residuals_in_units
+from ._result import FitResult, IterationRecord, make_result, outcome_status, residuals_in_units
 from ._start import common_stations
 
 
@@ -413,13 +413,15 @@ def solve(
 
 def _converged(problem: Problem, start, options: dict):
     """``(solver name, outcome, notes)`` of the first of `solve`'s attempts that
-    converges, without a `FitResult` (``outcome`` None where none does)."""
+    converges, without a `FitResult` (``outcome`` None where none does); converged
+    as its `FitResult` would say (`outcome_status`)."""
     attempts, notes = policy.attempts(options.get("solver", "auto")), []
     for name, outcome, note in _attempts(problem, start, **options):
         notes += [note] if note else []
-        if int(outcome.status) == _corrections.CONVERGED:
+        status = outcome_status(outcome)
+        if status == "converged":
             return name, outcome, notes
-        notes.append(_restarted(name, _corrections.STATUS[int(outcome.status)], attempts))
+        notes.append(_restarted(name, status, attempts))
     return None, None, notes
 
 

@@ -460,18 +460,30 @@ class FitResult:
         return pd.DataFrame(rows)
 
 
+def _solution_finite(outcome) -> bool:
+    return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in (outcome.theta, outcome.residuals,
+                                                                         outcome.jacobian))
+
+
+def outcome_status(outcome) -> str:
+    """The status of one member's `Outcome` row (NumPy) as its `FitResult` says it:
+    its own, but ``"integration-failed"`` where it converged to a solution whose
+    unknowns, residuals or Jacobian are not all finite."""
+    status = STATUS[int(outcome.status)]
+    return "integration-failed" if status == "converged" and not _solution_finite(outcome) else status
+
+
 def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     """Assemble a `FitResult` from one member's `Outcome` row (NumPy) of the
     corrections, falling back to its best recorded iterate if the solution does not
-    integrate (status ``"integration-failed"``)."""
-    status = STATUS[int(outcome.status)]
+    integrate (`outcome_status`)."""
+    status = outcome_status(outcome)
     theta, residuals, jacobian = (np.asarray(a, dtype=float) for a in (outcome.theta, outcome.residuals,
                                                                         outcome.jacobian))
     records = iteration_records(problem, outcome)
-    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(residuals)) and np.all(np.isfinite(jacobian))):
+    if not _solution_finite(outcome):
         theta = best_iterate(outcome)
         residuals, jacobian = problem.residuals_and_jacobian(theta)
-        status = "integration-failed" if status == "converged" else status
     if not np.all(np.isfinite(residuals)):  # not even the best iterate integrates
         raise AssertionError("the starting point integrated; the best iterate must too")
     converged = status == "converged"
