@@ -42,11 +42,12 @@ def test_the_gradient_is_that_of_the_value(problem, seed):
     flights, channels, orders, columns, shortest, inert = problem
     data, owners = _series(flights, channels, columns, shortest, inert, seed)
     theta = np.random.default_rng(seed + 10).normal(scale=0.7, size=sum(1 + o for o in orders))
-    value, gradient = _statistics._restricted(theta, data, owners, orders, gradient=True)
-    assert value == _statistics._restricted(theta, data, owners, orders)
+    series = _statistics._series(data, owners)
+    value, gradient = _statistics._restricted(theta, series, orders, gradient=True)
+    assert value == _statistics._restricted(theta, series, orders)
     step = 1e-6
-    central = [(_statistics._restricted(theta + e, data, owners, orders)
-                - _statistics._restricted(theta - e, data, owners, orders)) / (2 * step)
+    central = [(_statistics._restricted(theta + e, series, orders)
+                - _statistics._restricted(theta - e, series, orders)) / (2 * step)
                for e in np.eye(len(theta)) * step]
     np.testing.assert_allclose(gradient, central, rtol=1e-6, atol=1e-6 * np.max(np.abs(central)))
 
@@ -69,7 +70,8 @@ def test_reml_estimates_are_the_likelihood_maximum(rho):
     mask = np.ones(r.shape, bool)
     _, eta, covariance = _statistics._reml(r, mask, span, np.array([1]))
     data = [np.concatenate([r[f, :, :1], span[f, :, 0]], axis=1) for f in range(flights)]
-    objective = lambda theta: _statistics._restricted(theta, data, [0] * flights, [1])  # noqa: E731
+    series = _statistics._series(data, [0] * flights)
+    objective = lambda theta: _statistics._restricted(theta, series, [1])  # noqa: E731
     reference = minimize(objective, eta + 0.3, method="Nelder-Mead",
                          options={"xatol": 1e-9, "fatol": 1e-12, "maxiter": 20_000}).x
     np.testing.assert_allclose(eta, reference, atol=1e-5)

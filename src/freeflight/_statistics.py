@@ -423,24 +423,47 @@ def _reflected_derivatives(kappa, phi):
 
 
 def _predicted(x, phi):
-    """The exact AR prediction of each of ``x`` ``(n, m)`` (consecutive values of a
-    stationary series) from the values before it: ``sum_j phi[q, j] x[t - j]``,
-    ``q = min(t, p)`` (`_reflected`'s ``phi`` ``(p + 1, p + 1)``)."""
-    p, n = phi.shape[0] - 1, x.shape[0]
+    """The exact AR prediction of each of ``x`` ``(m, n, k)`` (m series of n
+    consecutive values of a stationary series, along axis 1) from the values before
+    it: ``sum_j phi[q, j] x[t - j]``, ``q = min(t, p)`` (`_reflected`'s ``phi``
+    ``(p + 1, p + 1)``)."""
+    p, n = phi.shape[0] - 1, x.shape[1]
     out = np.zeros_like(x)
     for t in range(1, min(p, n)):
-        out[t] = phi[t, 1:t + 1] @ x[t - 1::-1][:t]
+        out[:, t] = np.einsum("j,mjk->mk", phi[t, 1:t + 1], x[:, t - 1::-1][:, :t])
     for j in range(1, p + 1 if n > p else 0):
-        out[p:] += phi[p, j] * x[p - j: n - j]
+        out[:, p:] += phi[p, j] * x[:, p - j: n - j]
     return out
 
 
-def _restricted(theta, data, channels, order, gradient: bool = False):
+@dataclasses.dataclass(frozen=True)
+class _Series:
+    """The series of a restricted likelihood (`_restricted`), those of one channel
+    and length stacked: `groups` ``[(channel, x (m, n, 1 + k), rows)]``, ``rows``
+    each value's row in the series' concatenation (in the order given)."""
+
+    groups: tuple
+    n_rows: int
+
+
+def _series(data, channels) -> _Series:
+    """`_Series` of `data` (each ``(n, 1 + k)``: one flight's residuals in one of
+    `channels` at its measured stations, then the columns' span there)."""
+    first = np.cumsum([0] + [x.shape[0] for x in data])
+    members: dict = {}
+    for i, (c, x) in enumerate(zip(channels, data)):
+        members.setdefault((int(c), x.shape[0]), []).append(i)
+    groups = tuple((c, np.stack([data[i] for i in kept]),
+                    np.concatenate([np.arange(first[i], first[i + 1]) for i in kept]))
+                   for (c, _), kept in members.items())
+    return _Series(groups, int(first[-1]))
+
+
+def _restricted(theta, series: _Series, order, gradient: bool = False):
     """-2 log restricted likelihood (`residual_models`, up to a constant) of the AR
     models `theta` (per channel of `order`: log standard deviation, then arctanh of
-    its reflection coefficients) for the series `data` (each ``(n, 1 + k)``: one
-    flight's residuals in one of `channels` at its measured stations, then the
-    columns' span there); with `gradient`, ``(value, gradient)``.
+    its reflection coefficients) for `series` (`_series`); with `gradient`,
+    ``(value, gradient)``.
 
     Sigma^-1/2 is the exact AR prediction-error filter, so ``log|Sigma|`` is the sum
     of the log prediction variances, and the whitened series W = [Q~, r~] give
@@ -448,20 +471,23 @@ def _restricted(theta, data, channels, order, gradient: bool = False):
     is the chain rule through both: with ``A = Q~^T Q~``, ``beta = A^-1 Q~^T r~`` and
     ``e = r~ - Q~ beta``, the derivative by W is ``[2 Q~ A^-1 - 2 e beta^T, 2 e]``,
     and each unknown moves W through the filter's scale and predictor (the
-    Levinson-Durbin recursion differentiated, `_reflected_derivatives`)."""
+    Levinson-Durbin recursion differentiated, `_reflected_derivatives`). The series
+    of one channel and length are filtered together (one stack each)."""
     models, first = [], np.cumsum([0] + [1 + p for p in order[:-1]])  # each channel's first unknown
     for i, p in zip(first, order):
         kappa = np.tanh(theta[i + 1: i + 1 + p])
         models.append((float(np.exp(np.clip(theta[i], -700, 700))), kappa, *_reflected(kappa)))
-    parts, scales, logdet = [], [], 0.0
-    for c, x in zip(channels, data):
+    w = np.empty((series.n_rows, series.groups[0][1].shape[2]))
+    parts, logdet = [], 0.0
+    for c, x, rows in series.groups:
         sigma, kappa, phi, innovation = models[c]
-        q = np.minimum(np.arange(x.shape[0]), len(kappa))
+        m, n = x.shape[:2]
+        q = np.minimum(np.arange(n), len(kappa))
         scale = sigma * np.sqrt(innovation[q])  # each value's prediction standard deviation
-        parts.append((x - _predicted(x, phi)) / scale[:, None])
-        scales.append((q, scale))
-        logdet += np.sum(2 * np.log(sigma) + np.log(innovation[q]))
-    w = np.concatenate(parts)
+        part = (x - _predicted(x, phi)) / scale[:, None]
+        w[rows] = part.reshape(m * n, -1)
+        parts.append((part, q, scale))
+        logdet += m * np.sum(2 * np.log(sigma) + np.log(innovation[q]))
     w = np.concatenate([w[:, 1:], w[:, :1]], axis=1)  # the columns' span, then the residuals
     gram = w.T @ w  # one Cholesky of the Gram: twice as fast as a QR of w here
     diagonal = np.diagonal(gram)
@@ -474,32 +500,38 @@ def _restricted(theta, data, channels, order, gradient: bool = False):
     value = logdet + 2 * np.sum(np.log(triangle[:-1][kept])) + triangle[-1] ** 2
     if not gradient:
         return value
-    from scipy.linalg import cho_solve, solve_triangular
+    from scipy.linalg.lapack import dtrtri
 
     k = w.shape[1] - 1
-    beta = solve_triangular(lower[:k, :k], lower[k, :k], lower=True, trans="T")
+    inverse, info = dtrtri(lower[:k, :k], lower=1) if k else (np.zeros((0, 0)), 0)  # A = L L^T: A^-1 = L^-T L^-1
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the whitened columns' Cholesky factor is singular (dtrtri info {info})")
+    beta = inverse.T @ lower[k, :k]
     e = w[:, k] - w[:, :k] @ beta
-    by_w = np.concatenate([2 * e[:, None], 2 * w[:, :k] @ cho_solve((lower[:k, :k], True), np.eye(k))
-                           - 2 * np.outer(e, beta)], axis=1)  # in the order of data's columns
+    by_w = np.concatenate([2 * e[:, None], 2 * w[:, :k] @ (inverse.T @ inverse) - 2 * np.outer(e, beta)],
+                          axis=1)  # in the order of data's columns
     # Per channel, what the gradient needs of its series, summed by the predictor's
     # order q = min(t, p) of each value t: `products[q]`, the whitened values times
     # their derivative by W; `count[q]`, the values; `lagged[q, j]`, that derivative
     # over the value's prediction sd times the value j stations before.
     sums = [(np.zeros(len(kappa) + 1), np.zeros(len(kappa) + 1), np.zeros((len(kappa) + 1,) * 2))
             for _, kappa, *_ in models]
-    row = 0
-    for c, x, w_c, (q, scale) in zip(channels, data, parts, scales):
-        n, p = x.shape[0], len(models[c][1])
-        g = by_w[row: row + n]
-        row += n
+    for (c, x, rows), (part, q, scale) in zip(series.groups, parts):
+        (m, n), p = x.shape[:2], len(models[c][1])
+        g = by_w[rows].reshape(part.shape)
         products, count, lagged = sums[c]
-        np.add.at(products, q, np.sum(g * w_c, axis=1))
-        np.add.at(count, q, 1.0)
+        along = np.sum(g * part, axis=(0, 2))  # by station: q = t below the order, then p
+        head = min(p, n)
+        products[:head] += along[:head]
+        count[:head] += m
+        if n > p:
+            products[p] += np.sum(along[p:])
+            count[p] += m * (n - p)
         h = g / scale[:, None]
         for t in range(1, min(p, n)):
-            lagged[t, 1:t + 1] += x[t - 1::-1][:t] @ h[t]
+            lagged[t, 1:t + 1] += np.einsum("mjk,mk->j", x[:, t - 1::-1][:, :t], h[:, t])
         for j in range(1, p + 1 if n > p else 0):
-            lagged[p, j] += np.sum(h[p:] * x[p - j: n - j])
+            lagged[p, j] += np.sum(h[:, p:] * x[:, p - j: n - j])
     out = np.zeros(len(theta))
     for (_, kappa, phi, _), (products, count, lagged), i in zip(models, sums, first):
         p = len(kappa)
@@ -522,8 +554,8 @@ def _reml(r, mask, basis, order):
     series = [(f, c, idx) for f, c, idx in series if idx.size]
     if not series:  # nothing measured (a flight that was not fitted)
         return np.zeros((1, n_channels)), np.zeros(0), np.zeros((0, 0))
-    data = [np.concatenate([r[f, idx, c][:, None], basis[f, idx, c, :]], axis=1) for f, c, idx in series]
-    channels = [c for _, c, _ in series]
+    prepared = _series([np.concatenate([r[f, idx, c][:, None], basis[f, idx, c, :]], axis=1) for f, c, idx in series],
+                       [c for _, c, _ in series])
     start = []
     for c in range(n_channels):
         values = r[..., c][mask[..., c]]
@@ -535,7 +567,7 @@ def _reml(r, mask, basis, order):
     order = [int(o) for o in order]
 
     def objective(theta, gradient=False):
-        return _restricted(theta, data, channels, order, gradient)
+        return _restricted(theta, prepared, order, gradient)
 
     start = np.clip(np.nan_to_num(np.array(start)), -700, 700)
     with np.errstate(all="ignore"):
@@ -578,13 +610,18 @@ def _autocovariance_of(eta, order, n_stations: int) -> np.ndarray:
         kappa = np.tanh(eta[i + 1: i + 1 + order[c]])
         i += 1 + int(order[c])
         phi, innovation = _reflected(kappa)
-        p, rho = len(kappa), [1.0]
+        p, rho, small = len(kappa), [1.0], 0  # small: how many of the last values are negligible
+        predictor = [float(a) for a in phi[p, 1:]]  # Python floats: the loop's arithmetic, not NumPy's per-scalar calls
         for k in range(1, n_stations):
             if k <= p:  # the autocorrelations of the reflections (Levinson-Durbin run backwards)
-                rho.append(kappa[k - 1] * innovation[k - 1] + sum(phi[k - 1, j] * rho[k - j] for j in range(1, k)))
-            else:
-                rho.append(sum(phi[p, j] * rho[k - j] for j in range(1, p + 1)) if p else 0.0)
-            if k >= p and all(abs(v) < NEGLIGIBLE_CORRELATION for v in rho[-max(p, 1):]):
+                value = float(kappa[k - 1] * innovation[k - 1] + sum(phi[k - 1, j] * rho[k - j] for j in range(1, k)))
+            else:  # the AR recursion, sum_j phi[p, j] rho[k - j]
+                value = 0.0
+                for a, previous in zip(predictor, rho[: k - p - 1: -1]):
+                    value += a * previous
+            rho.append(value)
+            small = small + 1 if abs(value) < NEGLIGIBLE_CORRELATION else 0
+            if k >= p and small >= max(p, 1):
                 break
         columns.append(np.array(rho) * sigma**2)
     width = max(len(col) for col in columns)
