@@ -13,7 +13,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import freeflight as ff
-from freeflight import _interpolate
+from freeflight import _interpolate, _statistics
 
 TRUE = dict(C1=-0.006, C2=1.0e-4, C3=0.0196, C4=-3.1e-5, alpha0=15.0, dalpha0=0.3)
 STATIONS = np.linspace(0.0, 100.0, 120)  # dense: the motion spans ~2 cycles over 120 stations
@@ -67,15 +67,21 @@ def t_coverage(batch, truth):
     return np.mean(np.abs(batch.values[ok] - truth) < half)
 
 
-def test_white_noise_intervals_cover_and_are_the_white_ones(clean):
+def test_white_noise_intervals_cover_and_are_the_white_ones(clean, monkeypatch):
     """White noise: the residual model is white for nearly every flight, so stderr
     is the white-noise value, and the 95% intervals cover 93-97% (200 fits, 6
-    unknowns each)."""
+    unknowns each). Only the flights whose residual model is not white get a REML
+    fit of it (`freeflight._statistics.residual_models`)."""
+    fitted = []
+    reml = _statistics._reml
+    monkeypatch.setattr(_statistics, "_reml", lambda *args: fitted.append(1) or reml(*args))
     covered, white, batch = batch_coverage(clean, 0.0)
     assert 0.93 <= covered <= 0.97, covered
     assert 0.93 <= t_coverage(batch, np.array([TRUE[b] for b in batch.free])) <= 0.97
     same = np.isclose(batch.stderr, batch.stderr_white, rtol=1e-12) | np.isnan(batch.stderr)
     assert same.all(axis=1).mean() >= 0.85
+    colored = int(np.sum(~same.all(axis=1)))  # converged flights with a residual model that is not white
+    assert 0 < colored <= len(fitted) <= colored + int(np.sum(~batch.converged)), (colored, len(fitted))
 
 
 def test_colored_noise_intervals_are_widened_for_single_flights(clean):

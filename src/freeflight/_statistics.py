@@ -390,9 +390,17 @@ def residual_models(r, mask, basis, order):
     coefficients (stationary by construction) and Sigma^-1/2 the exact AR
     prediction-error filter along each flight's measured stations. One small
     optimisation per fit (scipy's L-BFGS-B with the analytic gradient, `_restricted`,
-    from Yule-Walker)."""
+    from Yule-Walker).
+
+    A fit of a batch whose orders are all 0 is white: it gets no REML (its
+    autocovariance is 1 at lag 0: `statistics` uses only its correlation, and no
+    estimates). In a batch of white-noise flights BIC picks an order for a few (16 of
+    400 in B3's homogeneous campaign), and every fit's REML was most of `fit_batch`'s
+    time."""
     batch = r.shape[:-3]
-    out = [_reml(r[index], mask[index], basis[index], order[index]) for index in np.ndindex(*batch)]
+    white = (np.ones((1, r.shape[-1])), np.zeros(0), np.zeros((0, 0)))
+    out = [_reml(r[index], mask[index], basis[index], order[index]) if np.any(order[index] > 0) else white
+           for index in np.ndindex(*batch)]
     width = max(a[0].shape[0] for a in out)
     padded = np.stack([np.concatenate([a[0], np.zeros((width - a[0].shape[0],) + a[0].shape[1:])]) for a in out])
     return padded.reshape(batch + padded.shape[1:]), [(eta, w) for _, eta, w in out]
