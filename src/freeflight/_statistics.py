@@ -393,10 +393,10 @@ def residual_models(r, mask, basis, order):
     from Yule-Walker).
 
     A fit of a batch whose orders are all 0 is white: it gets no REML (its
-    autocovariance is 1 at lag 0: `statistics` uses only its correlation, and no
+    autocovariance is 1 at lag 0; `statistics` uses only its correlation, and no
     estimates). In a batch of white-noise flights BIC picks an order for a few (16 of
-    400 in B3's homogeneous campaign), and every fit's REML was most of `fit_batch`'s
-    time."""
+    400 in B3's homogeneous campaign): the others' REML would be most of
+    `fit_batch`'s time."""
     batch = r.shape[:-3]
     white = (np.ones((1, r.shape[-1])), np.zeros(0), np.zeros((0, 0)))
     out = [_reml(r[index], mask[index], basis[index], order[index]) if np.any(order[index] > 0) else white
