@@ -405,11 +405,14 @@ FIT = textwrap.dedent("""
 #: loads on first use only (`freeflight._LAZY`).
 UNWANTED = ("pandas", "matplotlib", "freeflight._diagnose", "freeflight._batch", "freeflight._profile",
             "freeflight._synthesize", "freeflight.extensions")
+#: What only tracing a program needs: a fit that loads its programs stored does
+#: without (~0.2 s of imports).
+TRACING = ("diffrax", "optimistix", "lineax")
 
 
 def _fit_process(folder, path, out) -> tuple[dict, str, dict]:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "FREEFLIGHT_CACHE": str(folder)}
-    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out), unwanted=UNWANTED)], env=env,
+    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out), unwanted=UNWANTED + TRACING)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     timings = next(line for line in done.stderr.splitlines() if "timings (s):" in line)
@@ -421,10 +424,11 @@ def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(t
     the solve the first stored (no trace, no compile), and so does the first call on
     a file whose flights have 22 stations (one bucket with 24); the command imports
     neither pandas nor matplotlib nor the parts of freeflight a fit does not use
-    (`UNWANTED`); ``--timings`` says where the time went."""
+    (`UNWANTED`), and a call that loads imports no library that only tracing needs
+    (`TRACING`); ``--timings`` says where the time went."""
     gemini = bundled("gemini.csv")
     first, timings, result = _fit_process(tmp_path / "cache", gemini, tmp_path / "1.json")
-    assert first == {"code": 0, "modules": []}
+    assert first == {"code": 0, "modules": sorted(TRACING)}
     assert " trace " in timings and " compile " in timings and "import" in timings and "total" in timings
     second, timings, again = _fit_process(tmp_path / "cache", gemini, tmp_path / "2.json")
     assert second == {"code": 0, "modules": []}

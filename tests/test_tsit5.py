@@ -63,4 +63,5 @@ def test_same_forward_mode_sensitivities_as_diffrax_tsit5(name, values, constant
 
 
 def test_default_integrator_uses_unrolled_tsit5():
-    assert isinstance(ff.Integrator().solver, ff.UnrolledTsit5)
+    assert ff.Integrator().solver is None and isinstance(ff.Integrator().stepper, ff.UnrolledTsit5)
+    assert isinstance(ff.Integrator(solver=diffrax.Tsit5()).stepper, diffrax.Tsit5)

@@ -56,7 +56,6 @@ try:
     from ._result import FitResult as FitResult, IterationRecord as IterationRecord, Parameter as Parameter
     from ._sensitivity import jacobian as jacobian
     from ._simulate import Integrator as Integrator, simulate as simulate
-    from ._tsit5 import UnrolledTsit5 as UnrolledTsit5
 finally:
     if _COLLECTING:
         _gc.enable()
@@ -75,6 +74,7 @@ _LAZY = {
     "diagnose": "._diagnose",
     "Term": "._diagnose.terms",
     "extensions": ".extensions",
+    "UnrolledTsit5": "._tsit5",
 }
 
 if _TYPE_CHECKING:  # what type checkers and editors see: the same names, imported
@@ -88,6 +88,7 @@ if _TYPE_CHECKING:  # what type checkers and editors see: the same names, import
     from ._profile import Profile as Profile, profiles as profiles
     from ._report import write_report as write_report
     from ._synthesize import describe_models as describe_models, synthesize as synthesize
+    from ._tsit5 import UnrolledTsit5 as UnrolledTsit5
 
 
 def __getattr__(name: str):

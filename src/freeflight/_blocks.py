@@ -35,10 +35,7 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-
-from ._policy import Undifferentiated
 
 #: Joint fits of at least this many flights are solved by blocks (measured in
 #: benchmarks/b8_joint_fits.py: below it the dense solve is as fast).
@@ -298,42 +295,6 @@ def dense(blocks: Blocks, jacobian: np.ndarray) -> np.ndarray:
         keep = index[:, j] >= 0
         out[np.flatnonzero(keep), :, index[keep, j]] = jo[keep, :, j]
     return out.reshape(-1, blocks.n_free)
-
-
-# -- the linear solver optimistix calls ------------------------------------------------------
-
-
-class Schur(Undifferentiated):
-    """The least-squares solution of a joint fit's (damped) linearisation by blocks,
-    for optimistix's descents: Levenberg-Marquardt's operator ``d -> (J d, sqrt(lambda)
-    d)`` or Gauss-Newton's ``d -> J d``. The blocks are read by ``ps + k`` products of
-    the operator (`Blocks.probes`) and the damping from the second part of one of
-    them; no ``(F n, p)`` matrix is formed or factored."""
-
-    blocks: Blocks = eqx.field(static=True)
-
-    def init(self, operator, options):
-        del options
-        probes = jnp.asarray(self.blocks.probes(), dtype=jnp.float64)
-        out = jax.vmap(operator.mv)(probes)
-        if isinstance(out, tuple):  # (J d, sqrt(lambda) d)
-            columns, damped = out
-            root = jnp.sum(damped[0] * probes[0]) / jnp.sum(probes[0] ** 2)
-        else:
-            columns, root = out, jnp.zeros((), probes.dtype)
-        js, jo = self.blocks.from_probes(columns)
-        return js, jo, root, Factor.of(js, jo, root**2)
-
-    def compute(self, state, vector, options):
-        del options
-        js, jo, root, factor = state
-        residuals, damped = vector if isinstance(vector, tuple) else (vector, None)
-        gs, go = self.blocks.gradient(js, jo, residuals)
-        if damped is not None:
-            vs, vo = self.blocks.gather(damped)
-            gs, go = gs + root * vs, go + root * vo
-        ds, do = factor.solve(gs, go)
-        return self.blocks.scatter(ds, do), lx.RESULTS.successful, {}
 
 
 def inverse_and_null_space(blocks: Blocks, js: np.ndarray, jo: np.ndarray):

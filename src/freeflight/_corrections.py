@@ -28,7 +28,10 @@ Members arrive in windows of `Corrections.window` through one compiled program; 
 slots and their members in progress are carried from one window to the next, and the
 last window drains them. The iteration history is part of each slot's state.
 Everything read from optimistix is its public interface: ``init``, ``step``,
-``terminate`` and the objective's own ``aux``.
+``terminate`` and the objective's own ``aux``. optimistix is imported by the
+functions that trace the programs, not by this module: a process that loads its
+programs stored (a warm ``freeflight fit``) never imports it, nor diffrax and
+lineax (issue #21; `tests/test_compiled.py` checks it).
 """
 
 from __future__ import annotations
@@ -38,17 +41,20 @@ import functools
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
 from ._evaluate import Evaluation, Frame, Member, Objective, ShapedObjective, local_values, output_shapes
 from ._compiled import Program
+
+if TYPE_CHECKING:
+    import optimistix as optx
 
 #: Phases of a slot.
 RANK, SOLVE, IDLE = range(3)
@@ -174,6 +180,8 @@ def _fresh(corrections: Corrections, member: Member):
 
     A Gauss-Newton solver's state is made from `ShapedObjective`, which traces no
     integration (any other solver's from the objective itself)."""
+    import optimistix as optx  # where the program is traced: see the module docstring
+
     (p,), dtype = member.candidates.shape[-1:], member.candidates.dtype
     shapes = output_shapes(corrections.evaluation, member.data.mask.shape, p)
     f_struct = jax.ShapeDtypeStruct(shapes[0], dtype)
@@ -209,6 +217,8 @@ def _floor_gain(residuals, jacobian):
 
 def _status_of(result) -> jax.Array:
     """Our status code for a failed optimistix result."""
+    import optimistix as optx
+
     return jnp.select([result == optx.RESULTS.nonlinear_divergence, result == optx.RESULTS.nonfinite],
                       [DIVERGED, NON_FINITE], FAILED)
 
@@ -217,6 +227,8 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     """One pass for one slot: a step, then what its phase makes of it. Returns the
     slot, its output record and whether its member finished (the record is that
     member's outcome then)."""
+    import optimistix as optx
+
     objective, solver = Objective(corrections.evaluation, batched=corrections.slots > 1), corrections.optimistix
     member = slot.member
     rank, solve = slot.phase == RANK, slot.phase == SOLVE

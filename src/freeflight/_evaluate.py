@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,59 +92,19 @@ class Evaluation:
 # -- flights ----------------------------------------------------------------------------
 
 
-class _Frozen(diffrax.AbstractAdaptiveSolver):
-    """A solver whose step fails a flight (its row of the stacked state) that is past
-    its blow-up limit or non-finite at the end of the step: the row becomes ``inf``
-    with zero error, so that it never sets the shared step size again.
-
-    Checked once per step, on the step's result (checking each stage's derivatives
-    cost half of a 64-flight evaluation's time).
-    """
-
-    solver: diffrax.AbstractSolver
-    alive: Callable = eqx.field(static=True)  # (n, n_states) -> (n,) bool
-
-    def __init__(self, solver, alive):
-        if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
-            # What diffeqsolve does for forward mode, which it cannot see through us.
-            solver = eqx.tree_at(lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None)
-        self.solver, self.alive = solver, alive
-
-    @property
-    def term_structure(self):
-        return self.solver.term_structure
-
-    @property
-    def interpolation_cls(self):
-        return self.solver.interpolation_cls
-
-    def order(self, terms):
-        return self.solver.order(terms)
-
-    def error_order(self, terms):
-        return self.solver.error_order(terms)
-
-    def init(self, terms, t0, t1, y0, args):
-        return self.solver.init(terms, t0, t1, y0, args)
-
-    def func(self, terms, t0, y0, args):
-        return self.solver.func(terms, t0, y0, args)
-
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        y1, error, dense, solver_state, result = self.solver.step(terms, t0, t1, y0, args, solver_state, made_jump)
-        ok = self.alive(y1)[:, None]
-        return jnp.where(ok, y1, jnp.inf), jnp.where(ok, error, 0.0), dense, solver_state, result
-
-
 def _solve_shared(model, integrator, coefficients, initial, x, constants, knots, splines, breaks, tolerance):
     """All flights (leading axis n) integrated as one ODE on common stations `x`.
 
     Step-size control uses the largest per-flight RMS error, so each flight is
     integrated at least as accurately as alone; a flight that blows up (non-finite,
-    or past `blow_up_limit`) fails alone (`_Frozen`). Returns ``(observed (n, S, C),
+    or past `blow_up_limit`) fails alone (`freeflight._frozen.Frozen`). Returns ``(observed (n, S, C),
     whole)``: observed ``inf`` for a failed flight, `whole` False when the
     integration as a whole failed (its step budget).
     """
+    import diffrax  # where the program is traced (`freeflight._simulate`)
+
+    from ._frozen import Frozen
+
     def one_rhs(s, y, c, k, kn, sp):
         return flight_functions(model, c, k, kn, sp)[0](s, y)
 
@@ -166,7 +124,7 @@ def _solve_shared(model, integrator, coefficients, initial, x, constants, knots,
 
     solution = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
-        _Frozen(integrator.solver, alive),
+        Frozen(integrator.stepper, alive),
         t0=0.0,
         t1=x[-1],
         dt0=None,

@@ -21,9 +21,9 @@ import dataclasses
 import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import optimistix as optx
 
 from . import _corrections
 from . import _noise
@@ -34,6 +34,9 @@ from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
 from ._result import FitResult, IterationRecord, make_result, outcome_status, residuals_in_units
 from ._start import common_stations
+
+if TYPE_CHECKING:
+    import optimistix as optx
 
 
 def fit(
@@ -360,8 +363,13 @@ def _better(a: FitResult, b: FitResult) -> bool:
 def check_options(solver, max_iterations) -> None:
     """Raise `ParameterError` for an unknown solver or an unusable iteration budget
     (not a positive integer, or above `policy.LIMITS`), before any work."""
-    if not isinstance(solver, optx.AbstractLeastSquaresSolver) and (not isinstance(solver, str)
-                                                                   or solver not in policy.SOLVERS):
+    if isinstance(solver, str):
+        known = solver in policy.SOLVERS
+    else:  # optimistix is imported by the caller who made the solver
+        import optimistix as optx
+
+        known = isinstance(solver, optx.AbstractLeastSquaresSolver)
+    if not known:
         raise ParameterError(f"unknown solver {solver!r}; use one of {', '.join(policy.SOLVERS)}")
     policy.check_iterations(max_iterations)
 

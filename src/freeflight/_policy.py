@@ -12,12 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 #: Termination of the corrections (optimistix's Cauchy criterion, max norm), on the
 #: scaled unknowns and on the residuals. A unit change of a scaled unknown moves the
@@ -172,36 +169,6 @@ def station_bucket(n: int) -> int:
 RANK_TOLERANCE = 1e-9
 
 
-def _silent(**fields):
-    """No iteration log (optimistix's ``verbose``)."""
-
-
-class TrustRegion(optx.ClassicalTrustRegion):
-    """Levenberg-Marquardt's trust region: `optx.ClassicalTrustRegion` widened
-    tenfold after a step whose actual reduction is at least 3/4 of the predicted
-    one (optimistix's default: 3.5x above 0.99), shrunk fourfold below 1/100, and
-    also accepting a step whose actual and predicted changes of the sum of squares
-    are both below `negligible` of it (MINPACK's ``ftol`` test).
-
-    Measured on the Gemini problem: from the data-based start 10 iterations instead
-    of 21; from 40 random starts 20% off, the same 36 reach the minimum, in a median
-    11 iterations instead of 15. At the minimum the next correction is ~1e-11 and its
-    actual change pure rounding (~1e-14 relative), which fails the ratio test half
-    the time (14 rejected steps in a row were seen); accepted, its negligible step
-    meets the termination test at once. A step this small is worth under ~1e-4
-    standard errors.
-    """
-
-    negligible: float = 1e-10
-
-    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
-        f = f_info.as_min()
-        predicted = self.predict_reduction(jax.tree.map(jnp.subtract, y_eval, y), f_info)
-        negligible = (jnp.abs(f_eval_info.as_min() - f) <= self.negligible * f) & (-predicted <= self.negligible * f)
-        return step_size, accept | negligible, result, new_state
-
-
 def per_member(function: Callable) -> Callable:
     """`function` (of arrays) whose batched form under `vmap` calls it once per
     member (`lax.map`) instead of once on the batch.
@@ -226,67 +193,6 @@ def per_member(function: Callable) -> Callable:
     return wrapped
 
 
-_svd = per_member(lambda matrix: tuple(jnp.linalg.svd(matrix, full_matrices=False)))
-
-
-class _Structure(eqx.Module):
-    """The unknowns' structure, carried static through a solver state."""
-
-    value: object = eqx.field(static=True)
-
-
-class Undifferentiated(lx.AbstractLinearSolver):
-    """What the least-squares solvers here share: never differentiated (the
-    corrections' Jacobian is an output, not a function), real, and of any rank."""
-
-    def transpose(self, state, options):
-        raise NotImplementedError(f"{type(self).__name__} is not differentiated")
-
-    def conj(self, state, options):
-        return state, {}
-
-    def assume_full_rank(self):
-        return False
-
-
-class MinimumNorm(Undifferentiated):
-    """The minimum-norm least-squares solution by SVD (as `lx.SVD`, with its cutoff),
-    one SVD per member under `vmap` (`per_member`): the linear solver of every
-    optimistix solver here. It leaves an unknown with a zero Jacobian column (an
-    inert padding unknown) where it is."""
-
-    def init(self, operator, options):
-        return _svd(operator.as_matrix()), _Structure(operator.in_structure())
-
-    def compute(self, state, vector, options):
-        (u, s, vt), structure = state
-        flat = jnp.concatenate([jnp.ravel(leaf) for leaf in jax.tree.leaves(vector)])
-        mask = s > jnp.finfo(s.dtype).eps * max(u.shape[0], vt.shape[1]) * s[0]
-        inverse = jnp.where(mask, 1.0 / jnp.where(mask, s, 1.0), 0.0)
-        solution = vt.T @ (inverse * (u.T @ flat))
-        leaves, treedef = jax.tree.flatten(structure.value)
-        parts = jnp.split(solution, np.cumsum([leaf.size for leaf in leaves])[:-1])
-        value = jax.tree.unflatten(treedef, [p.reshape(leaf.shape) for p, leaf in zip(parts, leaves)])
-        return value, lx.RESULTS.successful, {"rank": jnp.sum(mask)}
-
-
-class DampedGaussNewton(optx.AbstractGaussNewton):
-    """Gauss-Newton corrections with a backtracking (Armijo) line search.
-
-    The paper's full Gauss-Newton step is tried first at every iteration; if it does
-    not reduce the sum of squares enough, or its integration fails, it is halved
-    until it does. Assembled from optimistix parts: `NewtonDescent` (by SVD, `MinimumNorm`, so that
-    an unknown with a zero Jacobian column stays where it is) + `BacktrackingArmijo`.
-    """
-
-    rtol: float
-    atol: float
-    norm: Callable = optx.max_norm
-    descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=MinimumNorm())
-    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo(decrease_factor=0.5, slope=0.1)
-    verbose: Callable = _silent
-
-
 #: What ``solver="auto"`` runs: Levenberg-Marquardt (Gauss-Newton corrections inside
 #: a trust region, so that a trial point whose integration fails or that raises the
 #: sum of squares is a rejected step, never a result), then, for a member it did not
@@ -299,53 +205,46 @@ AUTO = ("levenberg-marquardt", "damped-gauss-newton")
 SOLVERS = ("auto", "levenberg-marquardt", "damped-gauss-newton", "gauss-newton")
 
 
-def solver(name: str, blocks=None) -> optx.AbstractLeastSquaresSolver:
+def solver(name: str, blocks=None):
     """The optimistix solver called `name` (one of `SOLVERS` but ``"auto"``), with
-    this module's tolerances; ``"gauss-newton"`` is the paper's plain, undamped
-    correction.
-
-    Scalar array fields (optimistix's `LearningRate` holds one) are plain floats
-    here: a program closing over a JAX array was dispatched, from its second call
-    on, without that constant among its arguments (jax 0.10.2: "Execution supplied
-    51 arguments but compiled program expected 55").
+    this module's tolerances and trust region; ``"gauss-newton"`` is the paper's
+    plain, undamped correction. Built by `freeflight._solvers` (imported here, when
+    a program is traced: a process that loads its programs stored never imports
+    optimistix).
 
     `blocks` (`freeflight._blocks.Blocks`): the linear solves go by the block-arrow
     structure of a joint fit (`Schur`) instead of the dense SVD (`MinimumNorm`)."""
-    with jax.ensure_compile_time_eval():  # concrete even when first asked for inside a trace
-        return _solver(name, blocks)
+    from . import _solvers
 
-
-def _solver(name, blocks=None):
-    from ._blocks import Schur
-
-    linear = MinimumNorm() if blocks is None else Schur(blocks)
-    if name == "levenberg-marquardt":
-        chosen = eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=linear),
-                             TRUST_REGION)
-    elif name == "damped-gauss-newton":
-        chosen = DampedGaussNewton(rtol=RTOL, atol=ATOL, descent=optx.NewtonDescent(linear_solver=linear))
-    elif name == "gauss-newton":
-        chosen = optx.GaussNewton(rtol=RTOL, atol=ATOL, linear_solver=linear)
-    else:
-        raise ValueError(f"unknown solver {name!r}; use one of {', '.join(SOLVERS)}")
-    return concrete(chosen)
-
-
-def concrete(chosen: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeastSquaresSolver:
-    """`chosen` with its scalar array fields as floats (see `solver`), hashable."""
-    with jax.ensure_compile_time_eval():
-        return jax.tree.map(lambda leaf: float(leaf) if eqx.is_array(leaf) and leaf.ndim == 0 else leaf, chosen)
+    return _solvers.build(name, blocks)
 
 
 def attempts(name) -> tuple:
     """The solvers a fit with ``solver=name`` tries, in order (an optimistix solver
-    instance: itself)."""
-    if isinstance(name, optx.AbstractLeastSquaresSolver):
+    instance: itself, its scalar fields as floats)."""
+    if not isinstance(name, str):
+        from ._solvers import concrete
+
         return (concrete(name),)
     return AUTO if name == "auto" else (name,)
 
 
-TRUST_REGION = TrustRegion(high_cutoff=0.75, high_constant=10.0)
+#: Levenberg-Marquardt's trust region (`freeflight._solvers.TrustRegion`, optimistix's
+#: `ClassicalTrustRegion` with these fields): widened tenfold after a step whose actual
+#: reduction is at least 3/4 of the predicted one (optimistix's default: 3.5x above
+#: 0.99), shrunk fourfold below 1/100, and also accepting a step whose actual and
+#: predicted changes of the sum of squares are both below `NEGLIGIBLE_STEP` of it
+#: (MINPACK's ``ftol`` test).
+#:
+#: Measured on the Gemini problem: from the data-based start 10 iterations instead
+#: of 21; from 40 random starts 20% off, the same 36 reach the minimum, in a median
+#: 11 iterations instead of 15. At the minimum the next correction is ~1e-11 and its
+#: actual change pure rounding (~1e-14 relative), which fails the ratio test half
+#: the time (14 rejected steps in a row were seen); accepted, its negligible step
+#: meets the termination test at once. A step this small is worth under ~1e-4
+#: standard errors.
+TRUST_REGION = {"high_cutoff": 0.75, "high_constant": 10.0}
+NEGLIGIBLE_STEP = 1e-10
 
 
 def column_scale(jacobian):

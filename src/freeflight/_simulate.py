@@ -8,14 +8,18 @@ differentiation (Eq. 5 and 6), done by the autodiff system instead of by hand.
 A failed integration (blow-up, step budget spent) never produces numbers: its
 observed values are ``inf``, which the fitter treats as a rejected step and the
 public `simulate` reports as a `SimulationError`.
+
+diffrax is imported by the functions that integrate, not by this module: a process
+that loads its compiled programs stored (a warm ``freeflight fit``) never imports it
+(issue #21).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,8 +29,10 @@ from ._errors import DataError, ParameterError, SimulationError
 from ._interpolate import evaluate_spline, padded_spline
 from ._interpolate import resolve as resolve_interpolation
 from ._model import Model, check_vector_field_output
-from ._tsit5 import UnrolledTsit5
 from ._cache import quiet_checks
+
+if TYPE_CHECKING:
+    import diffrax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,9 +41,10 @@ class Integrator:
 
     **Arguments:**
 
-    - `solver`: a diffrax solver; adaptive explicit Runge-Kutta (default
-      `UnrolledTsit5`: diffrax's Tsit5 with its stages written out, the same
+    - `solver`: a diffrax solver, adaptive explicit Runge-Kutta; None (the default)
+      for `UnrolledTsit5`, diffrax's Tsit5 with its stages written out (the same
       results at a third to half of the cost; ``diffrax.Tsit5()`` works too).
+      `stepper` is the solver in use.
     - `rtol`, `atol`: step-size controller tolerances. The defaults keep the
       integration error near 1e-4 deg (measured on the four Gemini flights: at most
       7e-5 deg against a 1e-12 integration), a thousandth of range measurement
@@ -53,11 +60,20 @@ class Integrator:
       budget; raise it for models whose states legitimately grow a hundredfold.
     """
 
-    solver: diffrax.AbstractSolver = UnrolledTsit5()
+    solver: diffrax.AbstractSolver | None = None
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = 4096
     blow_up: float = 100.0
+
+    @property
+    def stepper(self) -> diffrax.AbstractSolver:
+        """The diffrax solver that integrates: `solver`, or `UnrolledTsit5`."""
+        if self.solver is not None:
+            return self.solver
+        from ._tsit5 import UnrolledTsit5
+
+        return UnrolledTsit5()
 
     @property
     def tolerance(self) -> np.ndarray:
@@ -230,6 +246,8 @@ def controller(tolerance, breaks=None, norm=None):
     """The step-size controller: PID at `tolerance` ``(rtol, atol)`` (traced), stepping
     to every point of `breaks` (``(B,)``: the knots of profiles that are not smooth,
     where the vector field has a corner or a jump) when there are any."""
+    import diffrax
+
     options = {} if norm is None else {"norm": norm}
     pid = diffrax.PIDController(rtol=tolerance[0], atol=tolerance[1], **options)
     if breaks is None or breaks.shape[-1] == 0:
@@ -247,6 +265,8 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
     both arrays are ``inf`` everywhere if the integration failed, and ``result`` is
     diffrax's status code.
     """
+    import diffrax
+
     field, observe = flight_functions(model, coefficients, constants, knots, splines)
     initial = model.initial_state(initial, coefficients, constants)
 
@@ -256,7 +276,7 @@ def solve_flight(model: Model, integrator: Integrator, coefficients, initial, x,
     bounded, limit = blow_up_limit(model, integrator, initial)
     solution = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
-        integrator.solver,
+        integrator.stepper,
         t0=0.0,
         t1=x[-1],
         dt0=None,
@@ -353,6 +373,8 @@ def simulate(
     if not np.all(np.isfinite(states)):
         row = int(np.argmax(~np.all(np.isfinite(states), axis=1)))
         where = f"before x = {float(np.asarray(x)[row]):g}"
+        import diffrax
+
         if result == diffrax.RESULTS.event_occurred:
             why = (f"a state exceeded the blow-up guard {where} (Integrator.blow_up = {integrator.blow_up:g} x "
                    "(1 + the largest initial state)): the motion diverges from these values, e.g. it starts "
