@@ -17,7 +17,9 @@ sees it), on the bundled four Gemini-like flights (12 unknowns, 24 stations each
   freeflight's solution with every unknown `--scipy-offset` off (default 10%; 0: from
   the solution itself, SciPy's least work).
 
-Rounds alternate the calls, so load affects them alike; medians are reported.
+Rounds alternate the calls, so load affects them alike; medians are reported. The
+processes write and reuse Python's bytecode whatever ``PYTHONDONTWRITEBYTECODE``
+says, as a user's Python does (and as a pip install compiles it).
 ``--baseline DIR`` also runs the warm and first calls with the freeflight source of
 DIR (a checkout of an earlier commit, ``DIR/src``), in the same rounds.
 
@@ -103,7 +105,11 @@ def main(argv=None):
         start = json.dumps(C.offset({n: solution.parameters[n].value for n in solution.free}, args.scipy_offset))
         scipy_code = SCIPY.format(bench=str(C.HERE), csv=gemini, start=start)
 
-        env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+        # Python writes and reuses bytecode, as it does by default and as a pip install
+        # compiles it: a shell that sets PYTHONDONTWRITEBYTECODE (this machine's does)
+        # would compile freeflight's modules from source in every process (~0.1-0.2 s).
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["JAX_PLATFORMS"] = os.environ.get("JAX_PLATFORMS", "cpu")
         trees = {} if args.scipy_only else {"freeflight": None}
         if args.baseline and not args.scipy_only:
             trees["baseline"] = os.path.join(os.path.abspath(args.baseline), "src")
