@@ -406,8 +406,8 @@ FIT = textwrap.dedent("""
 UNWANTED = ("pandas", "matplotlib", "freeflight._diagnose", "freeflight._batch", "freeflight._profile",
             "freeflight._synthesize", "freeflight.extensions")
 #: What only tracing a program needs: a fit that loads its programs stored does
-#: without (~0.2 s of imports).
-TRACING = ("diffrax", "optimistix", "lineax")
+#: without (~0.35 s of imports).
+TRACING = ("diffrax", "optimistix", "lineax", "equinox")
 
 
 def _fit_process(folder, path, out) -> tuple[dict, str, dict]:

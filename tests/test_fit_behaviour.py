@@ -179,7 +179,8 @@ def _state_parts(corrections, member, objective):
     import jax
     import equinox as eqx
 
-    from freeflight._evaluate import Frame, output_shapes
+    from freeflight._evaluate import output_shapes
+    from freeflight._objective import Frame
 
     p = member.candidates.shape[-1]
     shapes = output_shapes(corrections.evaluation, member.data.mask.shape, p)
@@ -201,7 +202,7 @@ def test_the_solver_state_made_without_the_integration_is_the_objectives(solver,
     import dataclasses
 
     from freeflight import _fit
-    from freeflight._evaluate import Objective, ShapedObjective
+    from freeflight._objective import Objective, ShapedObjective
 
     flights = gemini_flights(seed=0)
     if by_blocks:  # a joint fit of enough flights to go by blocks
@@ -277,7 +278,7 @@ def test_a_candidate_that_does_not_integrate_is_passed_over_wherever_it_stands(p
 ])
 def test_the_corrections_stop_at_the_minimum_instead_of_rejecting_noise(flights):
     """At the minimum the next correction's outcome is rounding or integration noise:
-    `policy.TrustRegion` accepts a negligible one and `policy.NOISE_FLOOR` ends the fit
+    `policy.TRUST_REGION` (`freeflight._solvers.TrustRegion`) accepts a negligible one and `policy.NOISE_FLOOR` ends the fit
     once a correction would gain less than the noise (optimistix's own tests rejected
     14-15 such steps in a row on these flights, each an integration)."""
     with warnings.catch_warnings():

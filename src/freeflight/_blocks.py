@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -184,7 +183,9 @@ def _xp(*arrays):
     return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
-class Factor(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class Factor:
     """The damped normal matrix ``J^T J + damping I`` of blocks ``(Js, Jo)``, factored
     by the Schur complement of the own blocks (see the module docstring); JAX or
     NumPy arrays alike (`of`)."""

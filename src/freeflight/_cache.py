@@ -5,7 +5,7 @@ compiling.
 
 JAX never stores a program that contains host callbacks, and equinox's runtime checks
 (inside diffrax) are host callbacks unless equinox's ``EQX_ON_ERROR`` is ``nan``. Every
-compiled function of freeflight is therefore wrapped by `quiet_checks`: while it
+compiled function of freeflight is therefore wrapped by `quiet_checks` (`quiet_jit`): while it
 traces, the checks yield NaN, which freeflight treats as a failed integration. The
 setting is restored after each call, so a user's own equinox programs keep equinox's
 default. An ``EQX_ON_ERROR`` set in the environment (``breakpoint`` to debug) wins.
@@ -57,8 +57,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     compilation_cache.reset_cache()  # a compile before this call would have fixed "no cache"
     _FOLDER[:] = [folder]
-    errors = _equinox_errors()
-    if cacheable_checks and errors is not None:
+    errors = _equinox_errors() if cacheable_checks else None
+    if errors is not None:
         errors.EQX_ON_ERROR = "nan"
     return folder
 
@@ -113,5 +113,25 @@ def quiet_checks(function):
     def quietly(*args, **kwargs):
         with checks_as_nan():
             return function(*args, **kwargs)
+
+    return quietly
+
+
+def quiet_jit(function):
+    """``eqx.filter_jit(function)`` with equinox's checks quiet while it runs
+    (`quiet_checks`): freeflight's compiled functions outside the corrections
+    (`simulate`, `jacobian`, a problem's residuals). equinox is imported at the
+    first call, not where the function is defined, so that a process that calls
+    none of them (a warm ``freeflight fit``: issue #21) never imports it."""
+    compiled = []
+
+    @functools.wraps(function)
+    def quietly(*args, **kwargs):
+        if not compiled:
+            import equinox as eqx
+
+            compiled.append(eqx.filter_jit(function))
+        with checks_as_nan():
+            return compiled[0](*args, **kwargs)
 
     return quietly

@@ -159,7 +159,7 @@ def identity(obj, _seen=None) -> str:
                 f"{identity(cells, seen)},{identity(obj.__defaults__, seen)},{identity(obj.__kwdefaults__, seen)})")
     if isinstance(obj, (types.BuiltinFunctionType, type)):
         return f"{type(obj).__name__}({_defined_in(obj)}:{obj.__qualname__})"
-    if dataclasses.is_dataclass(obj):  # freeflight's records and every equinox Module
+    if dataclasses.is_dataclass(obj):  # freeflight's records, equinox Modules
         fields = [f"{f.name}={identity(getattr(obj, f.name, None), seen)}" for f in dataclasses.fields(obj)]
         return f"{type(obj).__qualname__}@{_defined_in(type(obj))}({','.join(fields)})"
     if isinstance(obj, np.ufunc):

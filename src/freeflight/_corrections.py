@@ -28,9 +28,9 @@ Members arrive in windows of `Corrections.window` through one compiled program; 
 slots and their members in progress are carried from one window to the next, and the
 last window drains them. The iteration history is part of each slot's state.
 Everything read from optimistix is its public interface: ``init``, ``step``,
-``terminate`` and the objective's own ``aux``. optimistix is imported by the
-functions that trace the programs, not by this module: a process that loads its
-programs stored (a warm ``freeflight fit``) never imports it, nor diffrax and
+``terminate`` and the objective's own ``aux``. optimistix and equinox are imported
+by the functions that trace the programs, not by this module: a process that loads
+its programs stored (a warm ``freeflight fit``) never imports them, nor diffrax and
 lineax (issue #21; `tests/test_compiled.py` checks it).
 """
 
@@ -43,14 +43,13 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _policy as policy
 from ._blocks import Blocks, column_norms, gain as block_gain
-from ._evaluate import Evaluation, Frame, Member, Objective, ShapedObjective, local_values, output_shapes
+from ._evaluate import Evaluation, Member, local_values, output_shapes
 from ._compiled import Program
 
 if TYPE_CHECKING:
@@ -104,7 +103,9 @@ class Corrections:
 
 
 
-class Slot(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class Slot:
     """The state of one slot (a leading axis over slots in the loop)."""
 
     ident: jax.Array  # () the member's id (the caller's), -1 when idle
@@ -124,7 +125,9 @@ class Slot(eqx.Module):
     history_y: jax.Array  # (T, p) or (T, 0): their scaled unknowns
 
 
-class Outcome(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class Outcome:
     """What the corrections give back per member (leading axis: output rows).
 
     ``theta``: the solution, the last accepted point (the first candidate when the
@@ -180,7 +183,10 @@ def _fresh(corrections: Corrections, member: Member):
 
     A Gauss-Newton solver's state is made from `ShapedObjective`, which traces no
     integration (any other solver's from the objective itself)."""
-    import optimistix as optx  # where the program is traced: see the module docstring
+    import equinox as eqx  # where the program is traced: see the module docstring
+    import optimistix as optx
+
+    from ._objective import Frame, Objective, ShapedObjective
 
     (p,), dtype = member.candidates.shape[-1:], member.candidates.dtype
     shapes = output_shapes(corrections.evaluation, member.data.mask.shape, p)
@@ -227,7 +233,10 @@ def _advance(corrections: Corrections, static_state, fresh_state, slot: Slot):
     """One pass for one slot: a step, then what its phase makes of it. Returns the
     slot, its output record and whether its member finished (the record is that
     member's outcome then)."""
+    import equinox as eqx
     import optimistix as optx
+
+    from ._objective import Frame, Objective
 
     objective, solver = Objective(corrections.evaluation, batched=corrections.slots > 1), corrections.optimistix
     member = slot.member

@@ -213,7 +213,7 @@ def solver(name: str, blocks=None):
     optimistix).
 
     `blocks` (`freeflight._blocks.Blocks`): the linear solves go by the block-arrow
-    structure of a joint fit (`Schur`) instead of the dense SVD (`MinimumNorm`)."""
+    structure of a joint fit (`_solvers.Schur`) instead of the dense SVD (`_solvers.MinimumNorm`)."""
     from . import _solvers
 
     return _solvers.build(name, blocks)

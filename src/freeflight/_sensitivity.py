@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,7 +19,7 @@ import numpy as np
 from ._interpolate import padded_spline
 from ._model import Model
 from ._simulate import Integrator, solve_flight
-from ._cache import quiet_checks
+from ._cache import quiet_jit
 
 
 def _single_flight_inputs(model, x, constants, profiles):
@@ -35,8 +34,7 @@ def _single_flight_inputs(model, x, constants, profiles):
     )
 
 
-@quiet_checks
-@eqx.filter_jit
+@quiet_jit
 def _observed_and_jacobian(model, integrator, vector, x, constants, knots, splines):
     n_coef = len(model.coefficients)
 

@@ -20,7 +20,6 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,7 +28,7 @@ from ._errors import DataError, ParameterError, SimulationError
 from ._interpolate import evaluate_spline, padded_spline
 from ._interpolate import resolve as resolve_interpolation
 from ._model import Model, check_vector_field_output
-from ._cache import quiet_checks
+from ._cache import quiet_jit
 
 if TYPE_CHECKING:
     import diffrax
@@ -88,7 +87,9 @@ class Integrator:
         return dataclasses.replace(self, rtol=0.0, atol=0.0)
 
 
-class FlightArrays(eqx.Module):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class FlightArrays:
     """Flights stacked for one compiled call; every array has leading axis = flight.
 
     Stations are padded to a common count by repeating each flight's last station,
@@ -303,7 +304,7 @@ def over_flights(function, *arrays):
     return jax.vmap(function)(*arrays)
 
 
-_solve_flight = quiet_checks(eqx.filter_jit(solve_flight))
+_solve_flight = quiet_jit(solve_flight)
 
 
 def simulate(
