@@ -361,6 +361,37 @@ def test_fresh_processes_load_a_program_with_lapack_calls(tmp_path):
     assert "load" in loaded["phases"] and loaded["value"] == first["value"]
 
 
+LAPACK = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    {before}
+    import jax
+    from freeflight import _cpu
+    assert _cpu.lapack_ready()
+    seen = {{"linalg": "scipy.linalg" in sys.modules, "kept": [n for n in _cpu.SCIPY_LAPACK if n in sys.modules]}}
+    a = np.arange(9.0).reshape(3, 3) + 3 * np.eye(3)
+    jax_values = np.asarray(jax.jit(lambda m: jax.numpy.linalg.svd(m)[1])(a))
+    import scipy.linalg
+    seen["attributes"] = [hasattr(scipy.linalg, n.rpartition(".")[2]) for n in _cpu.SCIPY_LAPACK]
+    seen["same"] = bool(np.allclose(jax_values, scipy.linalg.svd(a)[1], rtol=1e-13))
+    print(json.dumps(seen))
+""")
+
+
+@pytest.mark.parametrize("before", ["", "import scipy.linalg"], ids=["alone", "scipy.linalg-first"])
+def test_lapack_is_handed_to_jaxlib_without_importing_scipy_linalg(before):
+    """`lapack_ready` gives jaxlib SciPy's LAPACK without importing `scipy.linalg`
+    (~0.1-0.2 s of a warm one-off fit), leaves nothing of its own in ``sys.modules``,
+    and a later ``import scipy.linalg`` is whole; where `scipy.linalg` came first, it
+    is used as it is. A compiled SVD then computes what SciPy's does."""
+    done = subprocess.run([sys.executable, "-c", LAPACK.format(before=before)], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    assert seen == {"linalg": bool(before), "kept": ["scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"]
+                    if before else [], "attributes": [True, True], "same": True}
+
+
 # -- the fit ----------------------------------------------------------------------------------
 
 
@@ -406,13 +437,15 @@ FIT = textwrap.dedent("""
 UNWANTED = ("pandas", "matplotlib", "freeflight._diagnose", "freeflight._batch", "freeflight._profile",
             "freeflight._synthesize", "freeflight.extensions")
 #: What only tracing a program needs: a fit that loads its programs stored does
-#: without (~0.35 s of imports).
+#: without (~0.35 s of imports); nor does it import `scipy.linalg` (~0.1-0.2 s), whose
+#: LAPACK jaxlib's calls use (`freeflight._cpu.lapack_ready`).
 TRACING = ("diffrax", "optimistix", "lineax", "equinox")
+LOADING_SKIPS = TRACING + ("scipy.linalg",)
 
 
 def _fit_process(folder, path, out) -> tuple[dict, str, dict]:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "FREEFLIGHT_CACHE": str(folder)}
-    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out), unwanted=UNWANTED + TRACING)], env=env,
+    done = subprocess.run([sys.executable, "-c", FIT.format(path=str(path), out=str(out), unwanted=UNWANTED + LOADING_SKIPS)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     timings = next(line for line in done.stderr.splitlines() if "timings (s):" in line)
@@ -425,10 +458,10 @@ def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(t
     a file whose flights have 22 stations (one bucket with 24); the command imports
     neither pandas nor matplotlib nor the parts of freeflight a fit does not use
     (`UNWANTED`), and a call that loads imports no library that only tracing needs
-    (`TRACING`); ``--timings`` says where the time went."""
+    (`LOADING_SKIPS`); ``--timings`` says where the time went."""
     gemini = bundled("gemini.csv")
     first, timings, result = _fit_process(tmp_path / "cache", gemini, tmp_path / "1.json")
-    assert first == {"code": 0, "modules": sorted(TRACING)}
+    assert first["code"] == 0 and set(TRACING) <= set(first["modules"]) <= set(LOADING_SKIPS)
     assert " trace " in timings and " compile " in timings and "import" in timings and "total" in timings
     second, timings, again = _fit_process(tmp_path / "cache", gemini, tmp_path / "2.json")
     assert second == {"code": 0, "modules": []}

@@ -397,7 +397,7 @@ def _read_pointer(folder, key) -> str | None:
 
 
 #: Custom calls a loaded executable may make: LAPACK's, whose handlers JAX
-#: registers as it does for a loaded `jax.export` program (`_handlers_ready`).
+#: registers as it does for a loaded `jax.export` program (`freeflight._cpu.lapack_ready`).
 #: An executable calling any other is not stored (its handler may be missing in the
 #: next process, which would crash it).
 LOADABLE_CALLS = re.compile(r"lapack_\w+")
@@ -424,19 +424,6 @@ def _compile(lowered, platform: str):
     return compiled, getattr(_HITS, "count", 0) > before
 
 
-def _handlers_ready() -> bool:
-    """Register the CPU's LAPACK handlers, as JAX does before it calls a loaded
-    `jax.export` program (``jax._src.export._export._ensure_backends_initialized``);
-    False where this JAX has no such step (then nothing is loaded)."""
-    from jax._src.lax import linalg
-
-    initialize = getattr(linalg, "initialize_lapack", None)
-    if initialize is None:
-        return False
-    initialize()
-    return True
-
-
 def _load(folder, program: str | None, device):
     """The executable stored as `program` in `folder`, loaded onto `device`
     (default: JAX's), or None (none stored, or one that does not load: compiled
@@ -449,7 +436,7 @@ def _load(folder, program: str | None, device):
     with spent("load"):
         try:
             payload, in_tree, out_tree = pickle.loads(path.read_bytes())
-            if not _handlers_ready():
+            if not cpu.lapack_ready():
                 return None
             return serialize_executable.deserialize_and_load(
                 payload, in_tree, out_tree, execution_devices=None if device is None else [device])

@@ -1,7 +1,8 @@
 """How freeflight uses the CPU: cores as JAX devices (`fit_batch` spreads its queues
 over them), one BLAS thread while a fit, a batch or a diagnosis runs, XLA's CPU
-scheduler kept from spreading small operations over threads, and its programs
-compiled by XLA's classic fusion emitters (`compile_program`).
+scheduler kept from spreading small operations over threads, its programs compiled
+by XLA's classic fusion emitters (`compile_program`), and SciPy's LAPACK handed to
+jaxlib without importing `scipy.linalg` (`lapack_ready`).
 
 The programs of the differential corrections are loops of many small operations
 (an integration step of a few flights is microseconds of arithmetic). XLA's CPU
@@ -19,7 +20,11 @@ computed something in the process.
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
+import pathlib
+import sys
+import threading
 
 import jax
 from threadpoolctl import ThreadpoolController
@@ -141,6 +146,65 @@ def _blas():
     """The BLAS libraries' thread pools, found once (``threadpool_limits`` looks for
     them at every call, ~1.3 ms): SciPy's, which jaxlib's LAPACK calls use, loaded
     first."""
-    import scipy.linalg  # noqa: F401  (loads SciPy's OpenBLAS, as every fit's solve does)
+    lapack_ready()  # loads SciPy's OpenBLAS, as every fit's solve does
 
     return ThreadpoolController()
+
+
+#: SciPy's BLAS and LAPACK for Cython, whose functions jaxlib's CPU LAPACK kernels call.
+SCIPY_LAPACK = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+
+
+@functools.lru_cache(maxsize=1)
+def lapack_ready() -> bool:
+    """Hand SciPy's LAPACK to jaxlib, as JAX does before it runs a program with LAPACK
+    calls (a compiled program loaded from disk does not: `freeflight._compiled`);
+    False where this JAX has no such step.
+
+    jaxlib imports `SCIPY_LAPACK` by name, which runs `scipy.linalg`'s ``__init__``
+    and with it all of `scipy.linalg`: 0.1-0.2 s on the 2-core machine, a tenth to a
+    sixth of a warm ``freeflight fit`` (issue #21), where the two extension modules
+    alone load in ~0.01 s. So, unless `scipy.linalg` is imported already, they are
+    loaded here from SciPy's folder under their own names, for jaxlib to find, and
+    taken out of ``sys.modules`` again once it has their functions: a later
+    ``import scipy.linalg`` loads them as usual (the same modules: Cython's are one
+    per process). Where that fails (another layout of SciPy), the plain import."""
+    from jax._src.lax import linalg
+
+    initialize = getattr(linalg, "initialize_lapack", None)
+    if initialize is None:
+        return False
+    with _PLACING:
+        placed = [] if "scipy.linalg" in sys.modules else _place(SCIPY_LAPACK)
+        try:
+            initialize()
+        finally:
+            for name in placed:
+                del sys.modules[name]
+    return True
+
+
+_PLACING = threading.Lock()
+
+
+def _place(names) -> list[str]:
+    """Load the extension modules `names` of one SciPy package without importing the
+    package, into ``sys.modules``; the names placed (none where any fails)."""
+    placed = []
+    try:
+        spec = importlib.util.find_spec("scipy")
+        folder = pathlib.Path(spec.origin).parent.joinpath(*names[0].split(".")[1:-1])
+        for name in names:
+            if name in sys.modules:
+                continue
+            path = next(folder.glob(f"{name.rpartition('.')[2]}.*.so"))
+            found = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(found)
+            sys.modules[name] = module
+            placed.append(name)
+            found.loader.exec_module(module)
+    except Exception:  # noqa: BLE001  (no SciPy of this layout: jaxlib imports it itself)
+        for name in placed:
+            del sys.modules[name]
+        return []
+    return placed
