@@ -146,7 +146,8 @@ def _blas():
     """The BLAS libraries' thread pools, found once (``threadpool_limits`` looks for
     them at every call, ~1.3 ms): SciPy's, which jaxlib's LAPACK calls use, loaded
     first."""
-    lapack_ready()  # loads SciPy's OpenBLAS, as every fit's solve does
+    if not lapack_ready():  # loads SciPy's OpenBLAS, as every fit's solve does
+        import scipy.linalg  # noqa: F401  (a JAX without that step: SciPy's OpenBLAS all the same)
 
     return ThreadpoolController()
 
