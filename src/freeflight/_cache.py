@@ -123,15 +123,15 @@ def quiet_jit(function):
     (`simulate`, `jacobian`, a problem's residuals). equinox is imported at the
     first call, not where the function is defined, so that a process that calls
     none of them (a warm ``freeflight fit``: issue #21) never imports it."""
-    compiled = []
+
+    @functools.cache
+    def compiled():
+        import equinox as eqx
+
+        return eqx.filter_jit(function)
 
     @functools.wraps(function)
-    def quietly(*args, **kwargs):
-        if not compiled:
-            import equinox as eqx
+    def call(*args, **kwargs):
+        return compiled()(*args, **kwargs)
 
-            compiled.append(eqx.filter_jit(function))
-        with checks_as_nan():
-            return compiled[0](*args, **kwargs)
-
-    return quietly
+    return quiet_checks(call)
