@@ -23,8 +23,13 @@ import numpy as np
 import pytest
 
 import freeflight as ff
-from freeflight import _compiled, _policy
+from freeflight import _compiled, _cpu, _policy
 from freeflight.data import bundled
+
+#: The tests that load a stored program: a JAX without the step that hands LAPACK to
+#: a loaded program (before jax 0.10) loads none, and freeflight compiles instead.
+loads = pytest.mark.skipif(not _cpu.can_load_programs(),
+                           reason=f"jax {jax.__version__} cannot load stored programs (jax 0.10 and later can)")
 
 # -- identity ---------------------------------------------------------------------------------
 
@@ -185,6 +190,7 @@ def _run(program):
     return np.asarray(out[0]), times
 
 
+@loads
 def test_a_program_is_stored_and_loaded(folder):
     first, times = _run(_program(folder))
     assert "trace" in times and "store" in times
@@ -194,6 +200,17 @@ def test_a_program_is_stored_and_loaded(folder):
     np.testing.assert_array_equal(again, first)
 
 
+def test_a_jax_that_cannot_load_compiles_instead(folder, monkeypatch):
+    """Where JAX cannot hand LAPACK to a loaded program (`loads`), every process
+    traces and compiles the program it finds stored, to the same result."""
+    first, _ = _run(_program(folder))
+    monkeypatch.setattr(_cpu, "lapack_ready", lambda: False)
+    again, times = _run(_program(folder))
+    assert "trace" in times and "load" in times  # it looked, and compiled instead
+    np.testing.assert_array_equal(again, first)
+
+
+@loads
 def test_a_damaged_file_is_compiled_again_and_replaced(folder):
     first, _ = _run(_program(folder))
     (path,) = _stored(folder)
@@ -206,6 +223,7 @@ def test_a_damaged_file_is_compiled_again_and_replaced(folder):
     np.testing.assert_array_equal(third, first)
 
 
+@loads
 def test_a_new_environment_stores_its_program_although_jax_cache_has_the_same_text(folder, monkeypatch):
     """A new freeflight release (or library version) changes the environment but often
     not the program's text, which JAX's cache keys: each environment still compiles
@@ -233,6 +251,7 @@ def _programs(folder, count):
     return [_compiled.Program("solve", functools.partial(_solve, tag=tag + i), str(folder)) for i in range(count)]
 
 
+@loads
 def test_a_process_holds_at_most_held_programs_and_loads_a_dropped_one_again(folder, monkeypatch):
     """Every executable keeps memory maps of its own; a process that kept all it met
     passed Linux's limit of them and crashed. The least recently called beyond
@@ -344,6 +363,7 @@ def _process(folder) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@loads
 def test_fresh_processes_load_a_program_with_lapack_calls(tmp_path):
     """A fresh process has not registered LAPACK's handlers (no lowering ran): the
     load does, else the call crashes. Where JAX's own cache holds the program but the
@@ -378,6 +398,7 @@ LAPACK = textwrap.dedent("""
 """)
 
 
+@loads
 @pytest.mark.parametrize("before", ["", "import scipy.linalg"], ids=["alone", "scipy.linalg-first"])
 def test_lapack_is_handed_to_jaxlib_without_importing_scipy_linalg(before):
     """`lapack_ready` gives jaxlib SciPy's LAPACK without importing `scipy.linalg`
@@ -452,6 +473,7 @@ def _fit_process(folder, path, out) -> tuple[dict, str, dict]:
     return json.loads(done.stdout.strip().splitlines()[-1]), timings, json.loads(out.read_text())
 
 
+@loads
 def test_a_fresh_fit_process_loads_its_solve_also_for_a_file_of_another_length(tmp_path):
     """The issue's case: `freeflight fit` in fresh processes. The second call loads
     the solve the first stored (no trace, no compile), and so does the first call on

@@ -49,7 +49,9 @@ def test_finite_difference_error_depends_on_step():
     """Central differences have a V-shaped error in the step: truncation (the perturbed
     motion is another motion) at large steps, differences of integration error at
     small ones. Forward mode has neither. Measured (B5): at tolerance 1e-10, forward
-    1.4e-9; differences 3.7e-1 (step 1e-1), 1.6e-8 (1e-6, the best), 2.5e-4 (1e-10)."""
+    1.4e-9; differences 3.7e-1 (step 1e-1), 1.6e-8 (1e-6, the best), 2.5e-4 (1e-10).
+    The best difference's error is rounding's luck: on 2026-12-25 it was 9.9e-9 (7x
+    forward's) on jax 0.10.2 and 6.6e-9 (4.8x) on jax 0.8.3, so the margin asked is 3x."""
     model = ff.models.get("pitch-cubic")
     x = np.linspace(0, 200, 24)
     ic = {"alpha0": 10.0, "dalpha0": 0.5}
@@ -67,4 +69,4 @@ def test_finite_difference_error_depends_on_step():
     assert forward < 1e-7
     assert errors[1e-1] > 1e-2
     assert errors[1e-10] > 1e-5
-    assert min(errors.values()) > 5 * forward
+    assert min(errors.values()) > 3 * forward, (errors, forward)

@@ -156,6 +156,16 @@ def _blas():
 SCIPY_LAPACK = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
 
 
+def can_load_programs() -> bool:
+    """Whether this JAX can run a compiled program loaded from disk that calls LAPACK:
+    whether it has the step that hands LAPACK to one (``initialize_lapack``, since
+    jax 0.10). Where it has not, `freeflight._compiled` loads no stored program and
+    traces and compiles instead."""
+    from jax._src.lax import linalg
+
+    return hasattr(linalg, "initialize_lapack")
+
+
 @functools.lru_cache(maxsize=1)
 def lapack_ready() -> bool:
     """Hand SciPy's LAPACK to jaxlib, as JAX does before it runs a program with LAPACK
@@ -170,15 +180,14 @@ def lapack_ready() -> bool:
     taken out of ``sys.modules`` again once it has their functions: a later
     ``import scipy.linalg`` loads them as usual (the same modules: Cython's are one
     per process). Where that fails (another layout of SciPy), the plain import."""
+    if not can_load_programs():
+        return False
     from jax._src.lax import linalg
 
-    initialize = getattr(linalg, "initialize_lapack", None)
-    if initialize is None:
-        return False
     with _PLACING:
         placed = [] if "scipy.linalg" in sys.modules else _place(SCIPY_LAPACK)
         try:
-            initialize()
+            linalg.initialize_lapack()
         finally:
             for name in placed:
                 del sys.modules[name]
