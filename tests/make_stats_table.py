@@ -32,10 +32,6 @@ T_DOF = [1, 2, 4, 10, 50, 500, 100000]
 CHI_Q = [0.0, 1e-10, 0.5, 5.0, 30.0, 300.0, 3000.0, math.inf]
 CHI_DOF = [1, 2, 3, 10, 100, 1000]
 NORM_Z = [-40.0, -8.0, -1.0, 0.0, 1e-9, 1.0, 5.0, 8.0, 20.0, 37.0, 38.5]
-GAMMA_A = [0.5, 1.0, 2.5, 10.0, 50.0, 400.0, 5000.0]
-GAMMA_X = [0.0, 1e-8, 1e-3, 0.1, 1.0, 3.0, 10.0, 60.0, 500.0, 6000.0]
-BETA_AB = [0.5, 1.0, 3.0, 20.0, 200.0, 50000.0]
-BETA_X = [0.0, 1e-12, 1e-6, 0.01, 0.3, 0.5, 0.7, 0.99, 1 - 1e-6, 1.0]
 
 
 def cases():
@@ -49,10 +45,6 @@ def cases():
         yield "chi2_sf", (q, v)
     for z in NORM_Z:
         yield "normal_sf", (z,)
-    for a, x in itertools.product(GAMMA_A, GAMMA_X):
-        yield "regularized_gamma_q", (a, x)
-    for a, b, x in itertools.product(BETA_AB, BETA_AB, BETA_X):
-        yield "regularized_beta", (x, a, b)
 
 
 def reference(name, args, digits=70):
@@ -103,10 +95,6 @@ def reference(name, args, digits=70):
         return upper_gamma(big(args[1]) / 2, big(args[0]) / 2)
     if name == "normal_sf":
         return mp.erfc(big(args[0]) / mp.sqrt(2)) / 2
-    if name == "regularized_gamma_q":
-        return upper_gamma(*args)
-    if name == "regularized_beta":
-        return beta(*args)
     raise ValueError(name)
 
 

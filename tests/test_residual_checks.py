@@ -12,27 +12,13 @@ import types
 
 import numpy as np
 import pytest
-from scipy import special, stats
+from scipy import stats
 
 import freeflight as ff
 from freeflight._diagnose import checks
 from freeflight._diagnose import stats as tails
 
 # -- distribution tails against SciPy ------------------------------------------------------
-
-
-@pytest.mark.parametrize("a", [0.5, 1.0, 2.5, 10.0, 50.0, 400.0])
-@pytest.mark.parametrize("x", [1e-3, 0.1, 1.0, 3.0, 10.0, 60.0, 500.0])
-def test_regularized_gamma_q_matches_scipy(a, x):
-    expected = special.gammaincc(a, x)
-    assert tails.regularized_gamma_q(a, x) == pytest.approx(expected, rel=1e-11, abs=1e-300)
-
-
-@pytest.mark.parametrize("a", [0.5, 1.0, 3.0, 20.0, 200.0])
-@pytest.mark.parametrize("b", [0.5, 1.0, 3.0, 20.0, 200.0])
-@pytest.mark.parametrize("x", [1e-6, 0.01, 0.3, 0.5, 0.7, 0.99, 1 - 1e-6])
-def test_regularized_beta_matches_scipy(a, b, x):
-    assert tails.regularized_beta(x, a, b) == pytest.approx(special.betainc(a, b, x), rel=1e-11, abs=1e-300)
 
 
 @pytest.mark.parametrize("dfn, dfd", [(1, 5), (1, 80), (2, 37), (3, 7), (12, 400)])
@@ -57,10 +43,7 @@ def test_chi2_and_normal_tails_match_scipy(q, dof):
 
 def test_tails_edges():
     assert tails.f_sf(0.0, 1, 10) == 1.0 and tails.f_sf(math.inf, 1, 10) == 0.0
-    assert tails.regularized_beta(0.0, 2, 3) == 0.0 and tails.regularized_beta(1.0, 2, 3) == 1.0
-    assert tails.regularized_gamma_q(2.0, 0.0) == 1.0
-    with pytest.raises(ValueError):
-        tails.regularized_beta(0.5, 0.0, 1.0)
+    assert tails.chi2_sf(0.0, 3) == 1.0 and tails.t_two_sided(math.inf, 4) == 0.0
 
 
 # -- the checks on synthetic residuals ------------------------------------------------------

@@ -187,12 +187,6 @@ def publish_file(temporary: pathlib.Path, path: pathlib.Path, *, label: str, rep
 # -- strict JSON ---------------------------------------------------------------------------
 
 
-def finite_or_none(value):
-    """`value` as a float, or None where it is not finite."""
-    value = float(value)
-    return value if math.isfinite(value) else None
-
-
 def dumps(payload: dict, *, indent: int | None = 2) -> str:
     """`payload` as strict JSON: non-finite numbers become ``null`` and are listed under
     ``"non_finite"`` (``{"history[3]": "inf"}``, empty when there are none) so a reader

@@ -28,32 +28,6 @@ def _special():
     return special
 
 
-def regularized_gamma_q(a: float, x: float) -> float:
-    """``Q(a, x) = Gamma(a, x) / Gamma(a)``, the upper regularized incomplete gamma.
-
-    **Arguments:** `a` > 0 (ValueError otherwise); `x`, where ``x <= 0`` gives 1.
-    """
-    if a <= 0:
-        raise ValueError(f"regularized_gamma_q: a = {a} must be positive")
-    if x <= 0:
-        return 1.0
-    return float(_special().gammaincc(a, x))
-
-
-def regularized_beta(x: float, a: float, b: float) -> float:
-    """``I_x(a, b)``, the regularized incomplete beta function.
-
-    **Arguments:** `x`, clipped to [0, 1]; `a`, `b` > 0 (ValueError otherwise).
-    """
-    if a <= 0 or b <= 0:
-        raise ValueError(f"regularized_beta: a = {a}, b = {b} must be positive")
-    if x <= 0:
-        return 0.0
-    if x >= 1:
-        return 1.0
-    return float(_special().betainc(a, b, x))
-
-
 def _beta_tail(z: float, w: float, a: float, b: float) -> float:
     """``1 - I_z(a, b) = I_w(b, a)``, given both ``z`` and ``w = 1 - z`` (each accurate).
 
