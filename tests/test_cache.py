@@ -10,6 +10,11 @@ import subprocess
 import sys
 import textwrap
 
+import jax
+import pytest
+
+from freeflight import _cpu
+
 SCRIPT = textwrap.dedent("""
     import json
     import freeflight as ff, jax
@@ -30,6 +35,7 @@ def run(cache):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.skipif(not _cpu.can_load_programs(), reason=f"jax {jax.__version__}: import leaves the cache off")
 def test_import_turns_the_cache_on_and_leaves_equinox_alone(tmp_path):
     out = run(tmp_path / "cache")
     assert out["on"] and out["converged"]

@@ -65,9 +65,16 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, cacheable
 
 def enable_default() -> pathlib.Path | None:
     """The cache as ``import freeflight`` turns it on: None where
-    ``FREEFLIGHT_CACHE`` is off or the folder cannot be written (an unwritable home:
-    run uncached)."""
-    if os.environ.get("FREEFLIGHT_CACHE", "").lower() in OFF:
+    ``FREEFLIGHT_CACHE`` is off, the folder cannot be written (an unwritable home:
+    run uncached), or JAX is older than 0.10 (`freeflight._cpu.can_load_programs`).
+    The XLA of those logs a false error at every load of a cached CPU program
+    ("Target machine feature +prefer-no-scatter is not supported on the host machine
+    ... SIGILL", seen on jax 0.8.3 on the machine that compiled it), and freeflight's
+    own stored programs do not load there at all; `enable_compilation_cache` still
+    turns it on when asked."""
+    from ._cpu import can_load_programs
+
+    if os.environ.get("FREEFLIGHT_CACHE", "").lower() in OFF or not can_load_programs():
         return None
     try:
         return enable_compilation_cache()
