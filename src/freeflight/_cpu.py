@@ -147,7 +147,7 @@ def _blas():
     them at every call, ~1.3 ms): SciPy's, which jaxlib's LAPACK calls use, loaded
     first."""
     if not lapack_ready():  # loads SciPy's OpenBLAS, as every fit's solve does
-        import scipy.linalg  # noqa: F401  (a JAX without that step: SciPy's OpenBLAS all the same)
+        importlib.import_module("scipy.linalg")  # a JAX without that step: SciPy's OpenBLAS all the same
 
     return ThreadpoolController()
 
