@@ -20,6 +20,15 @@ Handing them out longest first instead (``--no-loadscope-reorder``, an ordered l
 here until 2026-12-24, which that reordering had silently overridden) was slower:
 10:06 against 9:11 back to back, with 18.9 against 16.7 minutes of CPU (files that
 need the same programs ran side by side, both compiling them, is the likely cause).
+
+Where the time goes (2026-12-25, JAX's compile events counted in the two workers):
+of ~1,090 worker-seconds, XLA compiled 904 programs in 307 s, tracing took 252 s and
+lowering 47 s; the rest is running them, Python, and subprocesses. JAX's cache hit 40
+times: the programs are nearly all distinct. The corrections' ``window`` programs (92)
+take ~60% of all trace and compile time, 2.3-2.8 s of each for the four Gemini
+flights; two thirds of the equations traced for one are made by JAX's jvp and vmap
+rules of the integration's while loops. Compiling the solves at -O2 (they ran 2-4x
+faster) made the suite slower: 12:07 against 9:44.
 """
 
 from __future__ import annotations
