@@ -28,7 +28,8 @@ times: the programs are nearly all distinct. The corrections' ``window`` program
 take ~60% of all trace and compile time, 2.3-2.8 s of each for the four Gemini
 flights; two thirds of the equations traced for one are made by JAX's jvp and vmap
 rules of the integration's while loops. Compiling the solves at -O2 (they ran 2-4x
-faster) made the suite slower: 12:07 against 9:44.
+faster) made the suite slower: 12:07 against 9:44; so did -O1 for every program,
+12:44 against 11:29 back to back (23.5 against 20.7 minutes of CPU).
 """
 
 from __future__ import annotations
