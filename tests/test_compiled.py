@@ -200,13 +200,26 @@ def test_a_program_is_stored_and_loaded(folder):
     np.testing.assert_array_equal(again, first)
 
 
-def test_a_jax_that_cannot_load_compiles_instead(folder, monkeypatch):
-    """Where JAX cannot hand LAPACK to a loaded program (`loads`), every process
-    traces and compiles the program it finds stored, to the same result."""
+@loads
+def test_a_program_that_cannot_be_handed_lapack_compiles_instead(folder, monkeypatch):
+    """Where LAPACK cannot be handed to a loaded program, a process traces and
+    compiles the program it finds stored, to the same result."""
     first, _ = _run(_program(folder))
     monkeypatch.setattr(_cpu, "lapack_ready", lambda: False)
     again, times = _run(_program(folder))
     assert "trace" in times and "load" in times  # it looked, and compiled instead
+    np.testing.assert_array_equal(again, first)
+
+
+def test_a_jax_that_cannot_load_stores_nothing(folder, monkeypatch):
+    """Where JAX cannot load a stored program (`loads`: before jax 0.10), nothing is
+    written to the folder, even with the cache turned on by hand, and every process
+    traces and compiles, to the same result."""
+    monkeypatch.setattr(_cpu, "can_load_programs", lambda: False)
+    first, times = _run(_program(folder))
+    assert "trace" in times and "store" not in times and not any(folder.rglob("*"))
+    again, times = _run(_program(folder))  # the next process's program
+    assert "trace" in times and "load" not in times
     np.testing.assert_array_equal(again, first)
 
 
@@ -285,8 +298,8 @@ def test_release_programs_gives_their_memory_back(folder):
     ff.release_programs()
     assert not _compiled._HELD
     assert grown > before and maps() <= before + 0.1 * (grown - before), (before, grown, maps())
-    value, times = _run(programs[0])  # and it still runs: loaded from the folder
-    assert "load" in times
+    value, times = _run(programs[0])  # and it still runs: loaded (compiled where JAX cannot load)
+    assert ("load" if _cpu.can_load_programs() else "trace") in times
 
 
 def test_the_cache_off_keeps_programs_in_the_process(monkeypatch, tmp_path):

@@ -381,9 +381,11 @@ class Program:
 
 
 def _folder(device) -> pathlib.Path | None:
-    """Where programs for `device` (default: JAX's) are kept; None: the cache is off."""
+    """Where programs for `device` (default: JAX's) are kept; None: the cache is off,
+    or this JAX cannot load a stored program (`freeflight._cpu.can_load_programs`), so
+    that nothing is stored that no process could use."""
     root = cache_folder()
-    if root is None:
+    if root is None or not cpu.can_load_programs():
         return None
     return root / "programs" / ("default" if device is None else f"{device.platform}{device.id}")
 
