@@ -65,3 +65,6 @@ def test_same_forward_mode_sensitivities_as_diffrax_tsit5(name, values, constant
 def test_default_integrator_uses_unrolled_tsit5():
     assert ff.Integrator().solver is None and isinstance(ff.Integrator().stepper, ff.UnrolledTsit5)
     assert isinstance(ff.Integrator(solver=diffrax.Tsit5()).stepper, diffrax.Tsit5)
+    # the default named is the default: one program, one key (it compiled twice before)
+    assert ff.Integrator(solver=ff.UnrolledTsit5()) == ff.Integrator()
+    assert ff.Integrator(solver=diffrax.Tsit5()) != ff.Integrator()

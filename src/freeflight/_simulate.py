@@ -43,7 +43,8 @@ class Integrator:
     - `solver`: a diffrax solver, adaptive explicit Runge-Kutta; None (the default)
       for `UnrolledTsit5`, diffrax's Tsit5 with its stages written out (the same
       results at a third to half of the cost; ``diffrax.Tsit5()`` works too).
-      `stepper` is the solver in use.
+      `stepper` is the solver in use; an `UnrolledTsit5()` given is kept as None,
+      so that it is the same integrator (and compiled program) as the default.
     - `rtol`, `atol`: step-size controller tolerances. The defaults keep the
       integration error near 1e-4 deg (measured on the four Gemini flights: at most
       7e-5 deg against a 1e-12 integration), a thousandth of range measurement
@@ -64,6 +65,13 @@ class Integrator:
     atol: float = 1e-6
     max_steps: int = 4096
     blow_up: float = 100.0
+
+    def __post_init__(self):
+        if self.solver is not None:  # diffrax is imported already, and with it `_tsit5`
+            from ._tsit5 import UnrolledTsit5
+
+            if type(self.solver) is UnrolledTsit5:  # the default, named: equal to it (one program)
+                object.__setattr__(self, "solver", None)
 
     @property
     def stepper(self) -> diffrax.AbstractSolver:
