@@ -235,3 +235,29 @@ def test_every_parameter_fixed_is_a_parameter_error(call, good):
         run()
     text = one_line(raised.value)
     assert "nothing to fit" in text and "simulate" in text and "C1" in text
+
+
+def _outcome(code, bad=None):
+    """One member's outcome row of 2 unknowns and 3 residuals, `bad` (a field name)
+    holding a NaN."""
+    arrays = dict(theta=np.ones(2), residuals=np.ones(3), jacobian=np.ones((3, 2)))
+    if bad is not None:
+        arrays[bad] = np.where(np.arange(arrays[bad].size).reshape(arrays[bad].shape) == 0, np.nan, arrays[bad])
+    return _corrections.Outcome(ident=np.asarray(0), start=np.ones(2), scale=np.ones(2), status=np.asarray(code),
+                                steps=np.asarray(3), count=np.asarray(3), history_loss=np.ones(5),
+                                history_y=np.zeros((5, 0)), **arrays)
+
+
+@pytest.mark.parametrize("code", range(len(_corrections.STATUS)))
+@pytest.mark.parametrize("bad", [None, "theta", "residuals", "jacobian"])
+def test_every_result_names_an_outcome_by_one_rule(code, bad):
+    """`fit`, `fit_batch`, `profile` and `diagnose` all name a member's outcome by
+    `outcome_status` (each had its own rule before): the solver's status, but
+    "integration-failed" wherever the solution is not finite, whatever the solver
+    said; a start that failed stays "start-failed". Only a finite, converged outcome
+    is converged."""
+    status = _corrections.STATUS[code]
+    expected = status if bad is None or status == "start-failed" else "integration-failed"
+    outcome = _outcome(code, bad)
+    assert _corrections.outcome_status(outcome) == expected
+    assert _corrections.converged(outcome) == (expected == "converged")

@@ -152,6 +152,27 @@ class Outcome:
     history_y: jax.Array
 
 
+def solution_finite(outcome: Outcome) -> bool:
+    """Whether one member's `outcome` row (NumPy) has finite unknowns, residuals and
+    Jacobian at its solution."""
+    return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in (outcome.theta, outcome.residuals,
+                                                                         outcome.jacobian))
+
+
+def outcome_status(outcome: Outcome) -> str:
+    """The status of one member's `outcome` row (NumPy), as every result says it
+    (`fit`, `fit_batch`, `profile`, `diagnose`): its `STATUS`, but
+    ``"integration-failed"`` where its solution is not finite (`solution_finite`),
+    whatever the solver's status (a start that failed stays ``"start-failed"``)."""
+    status = STATUS[int(outcome.status)]
+    return status if status == "start-failed" or solution_finite(outcome) else "integration-failed"
+
+
+def converged(outcome: Outcome) -> bool:
+    """Whether one member's `outcome` row (NumPy) converged (`outcome_status`)."""
+    return outcome_status(outcome) == "converged"
+
+
 def trimmed(outcome: Outcome, shape) -> Outcome:
     """One member's `outcome` (no leading axis) of a problem padded to more
     stations (`Problem.padded`), its residual and Jacobian rows cut back to the

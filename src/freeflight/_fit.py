@@ -32,7 +32,7 @@ from ._compiled import PHASES, spent, timing
 from ._cpu import one_blas_thread
 from ._errors import FitError, FreeflightWarning, ParameterError, StartWarning
 from ._problem import Problem
-from ._result import FitResult, IterationRecord, make_result, outcome_status, residuals_in_units
+from ._result import FitResult, IterationRecord, make_result, residuals_in_units
 from ._start import common_stations
 
 if TYPE_CHECKING:
@@ -426,7 +426,7 @@ def _converged(problem: Problem, start, options: dict):
     attempts, notes = policy.attempts(options.get("solver", "auto")), []
     for name, outcome, note in _attempts(problem, start, **options):
         notes += [note] if note else []
-        status = outcome_status(outcome)
+        status = _corrections.outcome_status(outcome)
         if status == "converged":
             return name, outcome, notes
         notes.append(_restarted(name, status, attempts))
@@ -452,22 +452,22 @@ def _attempts(problem: Problem, start, *, solver="auto", max_iterations: int = p
         program = corrections(padded, attempt, int(max_iterations))
         ranked = _corrections.run(program, [0], lambda ids: _corrections.stack([members[0]]))[0]
         ranked = _corrections.trimmed(ranked, shape)
-        if _corrections.STATUS[int(ranked.status)] == "start-failed":
+        if _corrections.outcome_status(ranked) == "start-failed":
             failed = problem.failed_flights(candidates[0])
             raise FitError(f"the starting values do not integrate for flight(s) {', '.join(failed) or '?'}; "
                            "give better guesses (guess={...})")
         outcomes = [ranked]
-        if int(ranked.status) != _corrections.CONVERGED and len(members) > 1:
+        if not _corrections.converged(ranked) and len(members) > 1:
             others = [i for i in range(1, len(members))
                       if not np.array_equal(members[i].candidates[0], ranked.start)]
             alone = _corrections.run(program, others, lambda ids: _corrections.stack([members[i] for i in ids]))
             outcomes += [_corrections.trimmed(alone[i], shape) for i in others
-                         if int(alone[i].status) != _corrections.START_FAILED]
-        chosen = min(outcomes, key=lambda o: (int(o.status) != _corrections.CONVERGED,
+                         if _corrections.outcome_status(alone[i]) != "start-failed"]
+        chosen = min(outcomes, key=lambda o: (not _corrections.converged(o),
                                              float(np.sum(np.asarray(o.residuals) ** 2))))
         note = None
         if chosen is not ranked:
             note = (f"{name} did not converge from the start closest to the data; converged from "
-                    "another start candidate" if int(chosen.status) == _corrections.CONVERGED else
+                    "another start candidate" if _corrections.converged(chosen) else
                     f"{name} did not converge from any start candidate")
         yield name, chosen, note

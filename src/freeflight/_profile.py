@@ -414,15 +414,14 @@ def solve_all(jobs) -> list[Point]:
 
 def _point(p: int, outcome, solver: str) -> Point:
     """The `Point` of one outcome row (the padding dropped)."""
-    status = _corrections.STATUS[int(outcome.status)]
+    status = _corrections.outcome_status(outcome)
     if status == "start-failed":
         return Point(None, math.nan, status, "the starting values do not integrate", ran=False)
+    if status == "integration-failed":
+        return Point(None, math.nan, status, "the final point did not integrate")
     theta = np.asarray(outcome.theta, dtype=float)[:p]
-    residuals = np.asarray(outcome.residuals, dtype=float)
-    with np.errstate(all="ignore"):
-        ssr = float(np.sum(residuals**2))
-    if not (math.isfinite(ssr) and np.all(np.isfinite(theta))):
-        return Point(None, math.nan, "integration-failed", "the final point did not integrate")
+    with np.errstate(over="ignore"):  # an overflowing sum is no minimum (`Point.ok`)
+        ssr = float(np.sum(np.asarray(outcome.residuals, dtype=float) ** 2))
     return Point(theta, ssr, status, "" if status == "converged" else f"{solver}: {status}")
 
 

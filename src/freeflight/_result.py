@@ -34,7 +34,7 @@ import numpy as np
 
 from . import _blocks
 from . import _statistics
-from ._corrections import STATUS
+from ._corrections import outcome_status, solution_finite
 from ._errors import IdentifiabilityWarning, ParameterError
 from ._io import provenance
 from ._noise import channel_units
@@ -460,19 +460,6 @@ class FitResult:
         return pd.DataFrame(rows)
 
 
-def _solution_finite(outcome) -> bool:
-    return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in (outcome.theta, outcome.residuals,
-                                                                         outcome.jacobian))
-
-
-def outcome_status(outcome) -> str:
-    """The status of one member's `Outcome` row (NumPy) as its `FitResult` says it:
-    its own, but ``"integration-failed"`` where it converged to a solution whose
-    unknowns, residuals or Jacobian are not all finite."""
-    status = STATUS[int(outcome.status)]
-    return "integration-failed" if status == "converged" and not _solution_finite(outcome) else status
-
-
 def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     """Assemble a `FitResult` from one member's `Outcome` row (NumPy) of the
     corrections, falling back to its best recorded iterate if the solution does not
@@ -481,7 +468,7 @@ def make_result(problem, outcome, *, solver: str, notes=()) -> FitResult:
     theta, residuals, jacobian = (np.asarray(a, dtype=float) for a in (outcome.theta, outcome.residuals,
                                                                         outcome.jacobian))
     records = iteration_records(problem, outcome)
-    if not _solution_finite(outcome):
+    if not solution_finite(outcome):
         theta = best_iterate(outcome)
         residuals, jacobian = problem.residuals_and_jacobian(theta)
     if not np.all(np.isfinite(residuals)):  # not even the best iterate integrates

@@ -198,8 +198,9 @@ def fit_batch(
                     flight (a guess is a candidate, as in `fit`), queued behind the rest."""
                     if not rescue:
                         return None
-                    return starts.rescues([i for i, status in zip(ids, outcome.status)
-                                           if status != _corrections.CONVERGED or starts.is_guessed(i)])
+                    each = (jax.tree.map(lambda a, r=r: a[r], outcome) for r in range(len(ids)))
+                    return starts.rescues([i for i, row in zip(ids, each)
+                                           if not _corrections.converged(row) or starts.is_guessed(i)])
 
                 def report(done, total, base=progressed[0]):
                     if progress is not None:
@@ -215,7 +216,7 @@ def fit_batch(
                     if ident != flight:
                         starts.rescued.add(flight)
                     outcomes[flight] = outcome
-                queue = [i for i in rows if outcomes[i].status != _corrections.CONVERGED]
+                queue = [i for i in rows if not _corrections.converged(outcomes[i])]
                 if not queue:
                     break
                 starts.restart(queue, {i: outcomes[i] for i in queue})  # the next solver from the same start
@@ -239,7 +240,7 @@ def fit_batch(
 
 def _sd(stacked, outcome, i, p) -> float:
     """Flight i's standard deviation of fit (weighted residuals; NaN if it did not converge)."""
-    if outcome.status != _corrections.CONVERGED:
+    if not _corrections.converged(outcome):
         return np.nan
     n = int(np.sum(np.asarray(stacked.mask[i]) > 0))
     return float(np.sqrt(np.sum(np.asarray(outcome.residuals) ** 2) / max(n - p, 1)))
@@ -290,7 +291,7 @@ def _finer(queue: _Queue, stacked, outcomes, rows, sigma):
     trial = dataclasses.replace(stacked, tolerance=np.maximum(tolerance / policy.TIGHTER, policy.FINEST_TOLERANCE))
     rows = [i for i in rows if np.min(tolerance[i]) > policy.FINEST_TOLERANCE]
     refits = queue.refit(rows, trial, outcomes) if rows else {}
-    return trial, {i: refit for i, refit in refits.items() if refit.status == _corrections.CONVERGED
+    return trial, {i: refit for i, refit in refits.items() if _corrections.converged(refit)
                    and policy.integration_move(_units(trial, refit, i), _units(stacked, outcomes[i], i), stacked.mask[i],
                                                sigma[i])[0] > policy.INTEGRATION_SHARE}
 
@@ -306,7 +307,7 @@ def _relax(queue: _Queue, stacked, outcomes):
     for _ in range(policy.MAX_RELAXATIONS):
         todo, weight = [], np.array(stacked.weight)
         for i, outcome in outcomes.items():
-            if outcome.status != _corrections.CONVERGED:
+            if not _corrections.converged(outcome):
                 continue
             new = _noise.estimate(_units(stacked, outcome, i)[None], np.asarray(stacked.mask[i])[None],
                                   np.asarray(stacked.measured[i])[None], channels)
@@ -332,7 +333,7 @@ def _check_integration(queue: _Queue, stacked, outcomes, sigma):
     the stack (with each flight's tolerances) and how many flights were refitted
     finer."""
     tightened = set()
-    rows = sorted((i for i, o in outcomes.items() if o.status == _corrections.CONVERGED),
+    rows = sorted((i for i, o in outcomes.items() if _corrections.converged(o)),
                   key=lambda i: float(np.nanmin(sigma[i])))
     candidates = rows[:CHECK_SAMPLE]
     for round_index in range(policy.TIGHTENINGS):
@@ -354,9 +355,9 @@ def _rescue_is_better(rescue, first, stacked, flight: int) -> bool:
     """Whether a rescue's `Outcome` replaces the flight's first one: it converged,
     and the first did not or reached a worse minimum (`policy.better_minimum`, the
     rule `fit` keeps a guess by)."""
-    if rescue.status != _corrections.CONVERGED:
+    if not _corrections.converged(rescue):
         return False
-    if first is None or first.status != _corrections.CONVERGED:
+    if first is None or not _corrections.converged(first):
         return True
     n = int(np.asarray(stacked.mask[flight]).sum())
     fits = [_statistics.statistics(np.asarray(o.residuals), np.asarray(o.jacobian), n) for o in (rescue, first)]
@@ -472,7 +473,9 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     stats = _statistics.statistics(np.where(finite[:, None], residuals, 0.0),
                                    np.where(finite[:, None, None], jacobian, 0.0), n_obs,
                                    scaled=noise is None or noise.estimated, layout=(1,) + np.shape(stacked.mask)[1:])
-    converged = (status == _corrections.CONVERGED) & finite
+    refused = dict(refused or {})
+    names_of_status = ["refused" if i in refused else _corrections.outcome_status(o) for i, o in enumerate(rows)]
+    converged = np.array([name == "converged" for name in names_of_status], dtype=bool)
     sd = np.where(finite, stats.sd, np.nan)
     values = np.where(converged[:, None], theta, np.nan)
     stderr = np.where(converged[:, None], stats.stderr, np.nan)
@@ -481,10 +484,6 @@ def _result(model, names, plan, stacked, outcomes, seconds, modes, devices, chun
     if noise is None or noise.kind == "common":
         sigma = np.repeat(sd[:, None], len(model.channel_names), axis=1)
     covariance = np.where(converged[:, None, None], stats.covariance, np.nan)
-    refused = dict(refused or {})
-    names_of_status = ["refused" if i in refused else
-                       _corrections.STATUS[s] if f or s == _corrections.START_FAILED else "integration-failed"
-                       for i, (s, f) in enumerate(zip(status, finite))]
     return BatchResult(
         model=model,
         flights=tuple(names),

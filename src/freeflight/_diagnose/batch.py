@@ -163,7 +163,7 @@ def _solve_group(jobs, indices, refits, solver_name):
 def _assemble(job, outcome, label) -> Refit:
     """The `Refit` of one job from its outcome (the padding dropped)."""
     p = len(job.start)
-    if int(outcome.status) == _corrections.START_FAILED:
+    if _corrections.outcome_status(outcome) == "start-failed":
         return Refit(None, error="the starting values do not integrate")
     trimmed = dataclasses.replace(outcome, theta=outcome.theta[:p], start=outcome.start[:p],
                                   scale=outcome.scale[:p], jacobian=outcome.jacobian[:, :p],
