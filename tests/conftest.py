@@ -30,6 +30,17 @@ flights; two thirds of the equations traced for one are made by JAX's jvp and vm
 rules of the integration's while loops. Compiling the solves at -O2 (they ran 2-4x
 faster) made the suite slower: 12:07 against 9:44; so did -O1 for every program,
 12:44 against 11:29 back to back (23.5 against 20.7 minutes of CPU).
+
+Why those programs are distinct (a log of every program the suite prepared, same
+day): 142 ``window`` programs were prepared, 90 of them distinct, 52 loaded from the
+run's folder. They differ by model (the catalog's seven, the tests' own, each
+diagnosis's extended variants), flights, stations and free unknowns; padding every
+fit's unknowns and fixed values to buckets, as the diagnosis does, would merge only
+4 to 8 of them.
+Integrating the sensitivities as states instead of `jacfwd` through the solver (the
+paper's Eq. 5 as one augmented ODE; a separate experiment, four Gemini flights)
+traced in 0.9 s against 1.5 s and compiled alike: ~50 s of the suite's ~1,060
+worker-seconds. Neither brings the suite near five minutes on two cores.
 """
 
 from __future__ import annotations
