@@ -354,4 +354,54 @@ def test_a_converged_fit_far_above_comparable_fits_is_warned(case):
         assert expected in poor[0], poor[0]
 
 
+@pytest.mark.parametrize("actual, warned", [(1.0, False), (1.35, True)])
+def test_stated_sigmas_too_small_by_a_third_are_warned_by_a_chi_square_test(actual, warned):
+    """Noise `actual` times the stated sigma: a third more (residuals 1.52 times the
+    sigma over 96 residuals) is far beyond chance (p = 8e-11 against `policy.STATED_P`)
+    and above `policy.STATED_SHARE`, so the fit says so (the old bound, 4 times, did
+    not); the stated sigma itself is no poor fit."""
+    flights = gemini_flights(seed=3, noise=actual * GEMINI_NOISE_LEVEL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = ff.fit("pitch-cubic", flights, noise={"alpha": GEMINI_NOISE_LEVEL})
+    poor = _poor(result)
+    assert bool(poor) == warned, (result.sd, poor)
+    if warned:
+        assert "stated sigmas" in poor[0] and "chi-square test rejects" in poor[0], poor[0]
+
+
+def test_correlated_noise_at_the_stated_sigma_is_no_poor_fit():
+    """AR(1) noise of lag-1 correlation 0.9 at 120 stations is smooth enough that local
+    cubics follow part of it (its scatter about them is a quarter of its level): with
+    the sigma stated, the stated sigma is the reference, and no seed of ten is called
+    a poor fit (before: 3 of 30 were, by the scatter). Estimated, the reason says the
+    noise may be correlated."""
+    import reference_equations as ref
+    from problems import GEMINI_FLIGHTS
+
+    dense = np.linspace(5.0, 200.0, 120)
+    clean = {n: ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a, "dalpha0": d}, dense)
+             for n, (a, d) in GEMINI_FLIGHTS.items()}
+    flagged = []
+    for seed in (4, 10, 24, 0, 1, 2, 3, 5, 6, 7):  # the first three: flagged before
+        rng = np.random.default_rng(seed)
+        flights = []
+        for name in clean:  # one AR(1) series a flight, drawn in turn
+            e = np.empty(dense.size)
+            e[0] = rng.standard_normal()
+            for i in range(1, dense.size):
+                e[i] = 0.9 * e[i - 1] + np.sqrt(1 - 0.9**2) * rng.standard_normal()
+            flights.append(ff.Flight(name, dense, {"alpha": clean[name] + GEMINI_NOISE_LEVEL * e}))
+        flights = ff.Flights(flights)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            stated = ff.fit("pitch-cubic", flights, noise={"alpha": GEMINI_NOISE_LEVEL})
+            if seed == 4:
+                estimated = ff.fit("pitch-cubic", flights)
+        flagged += [(seed, stated.sd)] * bool(_poor(stated))
+        if seed == 4:
+            (why,) = _poor(estimated)
+            assert "autocorrelated along the stations" in why and "the noise is correlated" in why, why
+    assert not flagged, flagged
+
 GEMINI_NOISE_LEVEL = 0.5

@@ -255,17 +255,21 @@ def _check_scale(result: FitResult) -> FitResult:
     why = poor_fit(result) if result.converged else None
     if why is None:
         return result
-    return _noted(result, f"converged, but {why}: the model, its fixed values or its start do not describe these "
-                          "data (`diagnose` looks for what is missing)")
+    return _noted(result, f"converged, but {why}{' ' if why.endswith(' or') else ': '}the model, its fixed values or "
+                          "its start do not describe these data (`diagnose` looks for what is missing)")
 
 
 def poor_fit(result: FitResult) -> str | None:
     """Why the residuals of `result` are more than `policy.POOR_FIT` times what
-    comparable fits reach, or None: (1) a channel's residual RMS against the data's
-    own scatter about local cubics (`freeflight._noise.scatter`, an upper bound of the
-    noise, so this never flags a fit at the noise); (2) a flight's residual RMS
-    against the median of the other flights' (three flights or more); (3) with known
-    sigmas, the residuals against them (reduced chi-square). Residuals below
+    comparable fits reach, or None: (1) with estimated noise, a channel's residual RMS
+    against the data's own scatter about local cubics (`freeflight._noise.scatter`, an
+    upper bound of white noise; noise correlated along the stations is partly
+    followed by the cubics, and the reason then says it may be that); (2) a flight's
+    residual RMS against the median of the other flights' (three flights or more);
+    (3) with known sigmas, instead of (1), the residuals against them: a reduced
+    chi-square above ``POOR_FIT^2``, or above ``STATED_SHARE^2`` where a chi-square
+    test that allows for the residuals' autocorrelation rejects the sigmas
+    (`policy.STATED_P`). Residuals below
     `policy.EXACT_SHARE` of the channel's largest measured value are exact data's
     integration error and never poor."""
     problem, limit = result.problem, policy.POOR_FIT
@@ -281,15 +285,18 @@ def poor_fit(result: FitResult) -> str | None:
         spread = np.full(len(names), np.nan)  # the data's scatter, once per set of common stations
         for stations, rows, indices in common_stations(result.flights, channel):
             spread[indices] = _noise.scatter_rows(stations, rows)
-        usable = np.isfinite(spread)
+        usable = np.isfinite(spread) & problem.noise.estimated  # stated sigmas are the noise: (3) judges
         if usable.any():
             level = float(np.sqrt(squares[usable].sum() / used[usable].sum()))
             bound = float(np.sqrt(np.mean(spread[usable] ** 2)))
             if level > max(limit * bound, exact):
                 worst = int(np.argmax(np.where(usable, own / np.maximum(spread, 1e-300), -np.inf)))
                 most = f"; most in {names[worst]}" if usable.sum() > 1 else ""
+                order, lag1 = result.residual_model.get(channel, (0, 0.0))
+                colored = (f", and autocorrelated along the stations (lag-1 correlation {lag1:.2g}): the noise is "
+                           "correlated (local cubics then follow part of it) or") if order > 0 else ""
                 return (f"the {channel} residuals (RMS {level:.3g}) are {level / bound:.2g} times the data's own "
-                        f"scatter about local cubics ({bound:.3g}{most})")
+                        f"scatter about local cubics ({bound:.3g}{most}){colored}")
         if len(names) >= 3:
             ratio = own / np.maximum(_median_of_others(own), 1e-300)
             i = int(np.argmax(ratio))
@@ -300,6 +307,17 @@ def poor_fit(result: FitResult) -> str | None:
         reduced = result.reduced_chi_square
         if reduced > limit**2:
             return f"the residuals are {np.sqrt(reduced):.2g} times the stated sigmas (reduced chi-square {reduced:.3g})"
+        if reduced > policy.STATED_SHARE**2:
+            from ._diagnose.stats import chi2_sf
+            from ._statistics import variance_inflation
+
+            inflation = max([1.0] + [variance_inflation(c) for c in result.residual_correlation.values()])
+            dof = max((result.n_observations - result.n_free) / inflation, 1.0)
+            p = chi2_sf(reduced * dof, dof)
+            if p < policy.STATED_P:
+                return (f"the residuals are {np.sqrt(reduced):.3g} times the stated sigmas (reduced chi-square "
+                        f"{reduced:.3g}; a chi-square test rejects the sigmas, p = {p:.2g} with {dof:.0f} degrees of "
+                        "freedom allowing for the residuals' autocorrelation)")
     return None
 
 

@@ -111,6 +111,18 @@ def integration_move(fine, coarse, mask, sigma) -> tuple[float, int]:
 POOR_FIT = 4.0
 EXACT_SHARE = 1e-4
 
+#: With stated sigmas, a converged fit is also poor where its residuals are at least
+#: `STATED_SHARE` times the sigmas (root reduced chi-square) and a chi-square test
+#: rejects the sigmas at `STATED_P`, its degrees of freedom divided by the
+#: residuals' variance inflation (`freeflight._statistics.variance_inflation` of
+#: each channel's residual model, the largest), so that autocorrelated noise at the
+#: stated level does not pass for misfit. Measured on a six-dof programme of three
+#: shots (known sigmas): at a wrong alias of the fast arm (25 stations over 150 m;
+#: Cma off by 148%, the spin of the wrong sign) the residuals are 1.49 times the
+#: sigmas, p = 1e-32; the right fits (50 over 150 m, 25 over 200 m) 1.00, p ~ 0.5.
+STATED_SHARE = 1.25
+STATED_P = 1e-3
+
 #: Solver steps a fit may take by default (candidate evaluations not counted).
 MAX_ITERATIONS = 100
 
