@@ -405,3 +405,20 @@ def test_correlated_noise_at_the_stated_sigma_is_no_poor_fit():
     assert not flagged, flagged
 
 GEMINI_NOISE_LEVEL = 0.5
+
+
+def test_the_stated_sigma_test_counts_correlated_residuals_as_fewer():
+    """`stated_sigma_test` (the poor-fit warning's and the diagnosis's): white
+    residuals give the plain chi-square tail; AR(1) residuals of lag-1 correlation 0.9
+    (variance inflation 19) count as a nineteenth as many, so the same reduced
+    chi-square is far less surprising."""
+    from scipy import stats
+
+    from freeflight._statistics import stated_sigma_test
+
+    dof, p = stated_sigma_test(1.3 * 380, 380, [np.ones(1)])
+    assert dof == 380 and p == pytest.approx(stats.chi2.sf(1.3 * 380, 380), rel=1e-10)
+    correlated = 0.9 ** np.arange(400)
+    dof, p_correlated = stated_sigma_test(1.3 * 380, 380, [np.ones(1), correlated])
+    assert dof == pytest.approx(20.0, rel=1e-6)
+    assert p_correlated == pytest.approx(stats.chi2.sf(1.3 * 20.0, 20.0), rel=1e-8) and p_correlated > 1e3 * p

@@ -308,12 +308,10 @@ def poor_fit(result: FitResult) -> str | None:
         if reduced > limit**2:
             return f"the residuals are {np.sqrt(reduced):.2g} times the stated sigmas (reduced chi-square {reduced:.3g})"
         if reduced > policy.STATED_SHARE**2:
-            from ._diagnose.stats import chi2_sf
-            from ._statistics import variance_inflation
+            from ._statistics import stated_sigma_test
 
-            inflation = max([1.0] + [variance_inflation(c) for c in result.residual_correlation.values()])
-            dof = max((result.n_observations - result.n_free) / inflation, 1.0)
-            p = chi2_sf(reduced * dof, dof)
+            dof, p = stated_sigma_test(result.chi_square, max(result.n_observations - result.n_free, 1),
+                                       result.residual_correlation.values())
             if p < policy.STATED_P:
                 return (f"the residuals are {np.sqrt(reduced):.3g} times the stated sigmas (reduced chi-square "
                         f"{reduced:.3g}; a chi-square test rejects the sigmas, p = {p:.2g} with {dof:.0f} degrees of "

@@ -230,6 +230,21 @@ def series_correlation(e, max_order: int = 3) -> np.ndarray:
     return _autocovariance_of(eta, np.array([order]), n)[:, 0]
 
 
+def stated_sigma_test(chi_square: float, dof: float, correlations) -> tuple[float, float]:
+    """``(degrees of freedom, p)`` of the chi-square test of stated sigmas: a fit's
+    `chi_square` on `dof` degrees of freedom (n - p), both divided by the largest
+    `variance_inflation` of its channels' residual `correlations` (autocorrelations at
+    lags 0..L), so that noise correlated along the stations at the stated level is
+    not taken for residuals above it (n correlated residuals are worth n / inflation
+    independent ones). `fit`'s poor-fit warning and the diagnosis's adequacy both
+    test by it."""
+    from ._diagnose.stats import chi2_sf
+
+    inflation = max([1.0] + [variance_inflation(c) for c in correlations])
+    effective = max(dof / inflation, 1.0)
+    return effective, chi2_sf(chi_square / dof * effective, effective)
+
+
 def variance_inflation(correlation) -> float:
     """``1 + 2 sum_k rho_k`` (at least 1): how many times the variance of a mean of
     many stations exceeds its independent-noise value, for noise of this

@@ -57,7 +57,7 @@ import math
 import numpy as np
 
 from .._errors import FreeflightError
-from .._statistics import series_correlation, variance_inflation, whiten
+from .._statistics import series_correlation, stated_sigma_test, variance_inflation, whiten
 from .findings import Check
 from .stats import chi2_sf, f_sf, normal_sf, t_sf, t_two_sided
 
@@ -404,7 +404,8 @@ def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
     channel, what signature, and where along the path its residuals are largest),
     an autocorrelation the residual model had to allow for (colored noise or smooth
     model error: the data do not tell which), and, with known sigmas, residuals
-    larger than the stated noise (chi-square test). `checks`: the residual checks of
+    larger than the stated noise (the chi-square test `stated_sigma_test`, which
+    allows for that autocorrelation). `checks`: the residual checks of
     `result` at `alpha`, where already made."""
     out = []
     for check in residual_checks(result, alpha) if checks is None else checks:
@@ -421,7 +422,7 @@ def adequacy(result, alpha: float = 0.01, checks=None) -> tuple[str, ...]:
     chi_square = getattr(result, "chi_square", None)
     if chi_square is not None and not result.problem.noise.estimated:
         dof = max(result.n_observations - result.n_free, 1)
-        p = chi2_sf(float(chi_square), dof)
+        _, p = stated_sigma_test(float(chi_square), dof, result.residual_correlation.values())
         if p < alpha:
             out.append(f"the residuals are larger than the stated noise (reduced chi-square {chi_square / dof:.3g}, "
                        f"p = {_p(p)}): a cause no candidate explains, or sigmas stated too small")
