@@ -49,6 +49,16 @@ def gemini_flights(seed=0, noise=GEMINI_NOISE, stations=24, length=200.0, truth=
     return flights
 
 
+def ar1_series(rng, size, rho):
+    """One AR(1) series of unit variance and lag-1 correlation `rho` (colored noise
+    along the stations), drawn one value at a time from `rng`."""
+    out = np.empty(size)
+    out[0] = rng.standard_normal()
+    for i in range(1, size):
+        out[i] = rho * out[i - 1] + np.sqrt(1 - rho**2) * rng.standard_normal()
+    return out
+
+
 def tricyclic_flight(stations=30, length=200.0, name="case1"):
     x = np.linspace(0.0, length, stations)
     alpha, beta = ref.trajectory_tricyclic(TRICYCLIC, TRICYCLIC_IC, TRICYCLIC_IX_IY, x)

@@ -31,19 +31,11 @@ import pytest
 
 import freeflight as ff
 import reference_equations as ref
-from problems import GEMINI, GEMINI_FLIGHTS, gemini_flights
+from problems import GEMINI, GEMINI_FLIGHTS, ar1_series, gemini_flights
 
 DENSE = np.linspace(5.0, 200.0, 120)
 STATIONS = np.linspace(5.0, 200.0, 24)
 NOISE = 0.5
-
-
-def _ar1(rng, size, rho):
-    out = np.empty(size)
-    out[0] = rng.standard_normal()
-    for i in range(1, size):
-        out[i] = rho * out[i - 1] + np.sqrt(1 - rho**2) * rng.standard_normal()
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +54,7 @@ def test_colored_noise_gives_no_findings_and_says_it_is_colored(clean_dense):
     diagnoses = []
     for seed in range(40):
         rng = np.random.default_rng(seed)
-        flights = ff.Flights([ff.Flight(n, DENSE, {"alpha": clean_dense[n] + NOISE * _ar1(rng, DENSE.size, 0.9)})
+        flights = ff.Flights([ff.Flight(n, DENSE, {"alpha": clean_dense[n] + NOISE * ar1_series(rng, DENSE.size, 0.9)})
                               for n in GEMINI_FLIGHTS])
         diagnoses.append(_diagnose(flights))
     found = [(seed, [f.label for f in d.findings]) for seed, d in enumerate(diagnoses) if d.findings]
@@ -137,7 +129,7 @@ def test_checks_of_colored_noise_are_generalised_least_squares():
 
     flags, seen = 0, 0
     for seed in range(40):
-        e = 0.5 * _ar1(np.random.default_rng(100 + seed), 120, 0.9)
+        e = 0.5 * ar1_series(np.random.default_rng(100 + seed), 120, 0.9)
         flags += checks._bias(e, "f alpha")[2] < 0.01
         seen += checks._bias(e + 1.0, "f alpha")[2] < 0.01
     assert flags <= 3 and seen >= 30, (flags, seen)

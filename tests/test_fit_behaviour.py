@@ -377,7 +377,7 @@ def test_correlated_noise_at_the_stated_sigma_is_no_poor_fit():
     a poor fit (before: 3 of 30 were, by the scatter). Estimated, the reason says the
     noise may be correlated."""
     import reference_equations as ref
-    from problems import GEMINI_FLIGHTS
+    from problems import GEMINI_FLIGHTS, ar1_series
 
     dense = np.linspace(5.0, 200.0, 120)
     clean = {n: ref.trajectory_pitch_cubic(GEMINI, {"alpha0": a, "dalpha0": d}, dense)
@@ -385,14 +385,8 @@ def test_correlated_noise_at_the_stated_sigma_is_no_poor_fit():
     flagged = []
     for seed in (4, 10, 24, 0, 1, 2, 3, 5, 6, 7):  # the first three: flagged before
         rng = np.random.default_rng(seed)
-        flights = []
-        for name in clean:  # one AR(1) series a flight, drawn in turn
-            e = np.empty(dense.size)
-            e[0] = rng.standard_normal()
-            for i in range(1, dense.size):
-                e[i] = 0.9 * e[i - 1] + np.sqrt(1 - 0.9**2) * rng.standard_normal()
-            flights.append(ff.Flight(name, dense, {"alpha": clean[name] + GEMINI_NOISE_LEVEL * e}))
-        flights = ff.Flights(flights)
+        flights = ff.Flights([ff.Flight(name, dense, {"alpha": clean[name] + GEMINI_NOISE_LEVEL
+                                                      * ar1_series(rng, dense.size, 0.9)}) for name in clean])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             stated = ff.fit("pitch-cubic", flights, noise={"alpha": GEMINI_NOISE_LEVEL})
