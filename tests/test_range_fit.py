@@ -66,6 +66,8 @@ def check_recovered(result):
     coefficient within 3.5 of its standard errors, the normalised sd near 1."""
     assert result.converged, result.message
     assert 0.85 < result.sd < 1.15  # normalised: the noise is known
+    # stated sigmas in s, m and deg, met: no poor-fit warning (`policy.STATED_SHARE`)
+    assert not [w for w in result.warnings if w.startswith("converged, but")], result.warnings
     value = {n: result.parameters[n].value for n in COEFFICIENTS}
     truth = six_dof.TRUTH
     assert abs(value["CX0"] / truth["CX0"] - 1) < 0.005
@@ -129,6 +131,9 @@ def test_drag_linear_in_mach_across_launch_speeds():
         assert abs(parameter.value / truth[name] - 1) < 0.01
     constant = _fit("point-mass", flights)
     assert constant.sd > 3 * result.sd  # one drag for all speeds does not fit the times
+    # ... and says so against the stated sigmas (s and m), as the right law does not
+    assert any(w.startswith("converged, but") and "stated sigmas" in w for w in constant.warnings), constant.warnings
+    assert not [w for w in result.warnings if w.startswith("converged, but")], result.warnings
     # The report's curve: at the knots, the knot values and their standard errors.
     from freeflight._curves import mach_curves
 
